@@ -1,0 +1,70 @@
+"""Model and gradient quality metrics (Table 1 protocol, SPEC §2).
+
+For a model fitted at the behaviour policy theta_0:
+- ``accuracy``: fraction of validation transitions with ``s' == argmax p_hat(. | s, a)``;
+- ``q_mse``: mean over all (s, a) of ``(Q^{pi,p_hat} - Q^{pi,p})^2``, both exact DP;
+- ``cosine_oracle``: cosine between the MVG estimate with ``Q^{pi,p_hat}`` and the same
+  estimator with the true ``Q^{pi,p}`` on the training data;
+- ``cosine_exact``: cosine between the MVG estimate and the closed-form ``grad J``;
+- ``heldout_nll``: mean negative log-likelihood of the validation transitions.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from gamps_cli.data import TrajectoryBatch
+from gamps_cli.domains import GridworldDomain
+from gamps_cli.gradients import cosine_similarity, mvg_coefficients
+from gamps_cli.models import GridworldEffectModel
+from gamps_cli.policies import Policy, TabularSoftmaxPolicy
+from gamps_cli.value import evaluate_policy, softmax_policy_gradient
+from gamps_cli.weighting import importance_weights
+
+METRICS = ("accuracy", "q_mse", "cosine_oracle", "cosine_exact", "heldout_nll")
+
+
+def mvg_estimate(policy: Policy, batch: TrajectoryBatch, q_NT: torch.Tensor, gamma: float) -> torch.Tensor:
+    """The sample MVG (SPEC §1 step 4) with Q values ``q_NT`` at the data's (s, a)."""
+    rho = importance_weights(policy, batch)
+    coeff = mvg_coefficients(rho, q_NT, batch.mask_NT, gamma)
+    return policy.weighted_score_sum(batch.obs_NT, batch.act_NT, coeff)
+
+
+def tabular_q_at(q_SA: torch.Tensor, batch: TrajectoryBatch) -> torch.Tensor:
+    """``Q(s[i,t], a[i,t])`` for a tabular Q, ``[N, T]``."""
+    return q_SA[batch.obs_NT, batch.act_NT]
+
+
+def accuracy(model: GridworldEffectModel, batch: TrajectoryBatch) -> float:
+    pred = model.most_likely_next()[batch.obs_NT, batch.act_NT]
+    return float((pred == batch.next_obs_NT)[batch.mask_NT].double().mean())
+
+
+def gridworld_metrics(
+    domain: GridworldDomain,
+    policy: TabularSoftmaxPolicy,
+    model: GridworldEffectModel,
+    train: TrajectoryBatch,
+    validation: TrajectoryBatch | None,
+) -> dict[str, float]:
+    """All Table 1 metrics of ``model`` at ``policy`` (accuracy and NLL need validation data)."""
+    pi = policy.probs()
+    R = domain.rewards()
+    q_true, _ = evaluate_policy(domain.true_transitions(), R, pi, domain.gamma)
+    q_model, _ = evaluate_policy(model.transition_tensor(), R, pi, domain.gamma)
+    g_model = mvg_estimate(policy, train, tabular_q_at(q_model, train), domain.gamma)
+    g_oracle = mvg_estimate(policy, train, tabular_q_at(q_true, train), domain.gamma)
+    g_exact = softmax_policy_gradient(
+        domain.true_transitions(), R, policy.logits, domain.initial_distribution(), domain.gamma
+    ).reshape(-1)
+    out = {
+        "q_mse": float(((q_model - q_true) ** 2).mean()),
+        "cosine_oracle": float(cosine_similarity(g_model, g_oracle)),
+        "cosine_exact": float(cosine_similarity(g_model, g_exact)),
+    }
+    if validation is not None:
+        out["accuracy"] = accuracy(model, validation)
+        lp = model.log_prob(validation.obs_NT, validation.act_NT, validation.next_obs_NT)
+        out["heldout_nll"] = float(-lp[validation.mask_NT].mean())
+    return out

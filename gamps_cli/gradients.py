@@ -1,0 +1,328 @@
+"""Policy-gradient estimators of GAMPS (SPEC section 1) on padded, masked tensors.
+
+Pure functions, no state, no I/O. Every computation is a batched tensor operation
+(``cumsum``, ``einsum``, masked sums); there is no Python loop over trajectories,
+time steps or parameters.
+
+Conventions (shapes in the argument names)
+------------------------------------------
+N trajectories, padded to length T; P policy parameters (flattened).
+
+* ``score_NTP`` -- per-sample score ``grad_theta log pi(a[i,t] | s[i,t])``, ``[N, T, P]``.
+* ``mask_NT``   -- ``[N, T]``, bool or float, nonzero on real transitions (each row is a
+  prefix of ones: ragged lengths ``T_i``).
+* ``logratio_NT`` -- ``log pi(a|s) - log pi_b(a|s)`` per step, ``[N, T]``.
+* ``rew_NT``    -- rewards ``r[i,t]``, ``[N, T]``.
+* ``q_NT``      -- Q estimates at ``(s[i,t], a[i,t])``, ``[N, T]``.
+* ``gamma``     -- discount factor (float).
+
+Entries of ``score_NTP``, ``logratio_NT``, ``rew_NT`` and ``q_NT`` at padding positions
+may hold arbitrary garbage (even ``inf``/``nan``): they are removed with
+``torch.where`` before any arithmetic, never merely multiplied by the mask.
+All results are float64. ``N`` in the ``1/N`` factors is ``score_NTP.shape[0]``, the
+number of trajectories in the batch.
+
+Importance weights
+------------------
+* per-decision ``rho(i, 0:t) = prod_{l<=t} pi(a_l|s_l) / pi_b(a_l|s_l)``
+  = ``exp(cumsum_t logratio)`` (:func:`per_decision_weights`);
+* whole-trajectory ``rho_i = rho(i, 0:T_i - 1)`` (:func:`trajectory_weights`).
+
+Estimators
+----------
+* MVG (Eq. 1):  ``g = (1/N) sum_i sum_t gamma^t rho(i,0:t) score[i,t] Q[i,t]``.
+* REINFORCE:    ``g = (1/N) sum_i rho_i G_i (R_i - b)``, ``G_i = sum_t score[i,t]``,
+  ``R_i = sum_t gamma^t r[i,t]``.
+* G(PO)MDP:     ``g = (1/N) sum_i sum_t rho(i,0:t) gamma^t (r[i,t] - b_t) G[i,t]``,
+  ``G[i,t] = sum_{l<=t} score[i,l]``.
+
+Baselines are component-wise and variance-minimising (Peters & Schaal 2008), see
+:func:`reinforce_optimal_baseline` and :func:`gpomdp_optimal_baseline`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "BASELINES",
+    "discounts",
+    "per_decision_weights",
+    "trajectory_weights",
+    "ess",
+    "mvg_coefficients",
+    "mvg",
+    "reinforce_optimal_baseline",
+    "reinforce",
+    "gpomdp_optimal_baseline",
+    "gpomdp",
+    "cosine_similarity",
+]
+
+DTYPE = torch.float64
+
+#: Valid values of the ``baseline`` argument of :func:`reinforce` and :func:`gpomdp`.
+BASELINES = ("optimal", "none")
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _bool_mask(mask_NT: torch.Tensor) -> torch.Tensor:
+    """``[N, T]`` bool mask (nonzero entries are valid transitions)."""
+    mask_NT = torch.as_tensor(mask_NT)
+    if mask_NT.dim() != 2:
+        raise ValueError(f"mask_NT must have shape [N, T], got {tuple(mask_NT.shape)}")
+    return mask_NT != 0
+
+
+def _masked(x: torch.Tensor, mask: torch.Tensor, name: str) -> torch.Tensor:
+    """``x`` as float64 with every padding entry replaced by exactly 0.
+
+    ``mask`` is a bool ``[N, T]`` mask; ``x`` is ``[N, T]`` or ``[N, T, P]`` (the mask is
+    broadcast over the trailing parameter axis). ``torch.where`` (not a product) so that
+    non-finite padding garbage cannot leak into the result.
+    """
+    x = torch.as_tensor(x, device=mask.device).to(DTYPE)
+    if tuple(x.shape[:2]) != tuple(mask.shape):
+        raise ValueError(
+            f"{name} has shape {tuple(x.shape)}, incompatible with mask_NT shape "
+            f"{tuple(mask.shape)}"
+        )
+    m = mask if x.dim() == 2 else mask.unsqueeze(-1)
+    return torch.where(m, x, torch.zeros((), dtype=DTYPE, device=x.device))
+
+
+def _check_baseline(baseline: str) -> None:
+    if baseline not in BASELINES:
+        raise ValueError(
+            f"unknown baseline {baseline!r}; valid values are "
+            + ", ".join(map(repr, BASELINES))
+        )
+
+
+def _weighted_mean_over_batch(
+    u: torch.Tensor, values: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
+    """Component-wise ``sum_i u_i^2 v_i / sum_i u_i^2`` over axis 0 (0 where the sum is 0).
+
+    ``u`` and ``values`` broadcast against each other; ``valid`` (bool, same broadcast
+    shape as ``u``) selects the terms that enter the sums. ``u`` is rescaled by its
+    largest magnitude along axis 0 first: the ratio is invariant to that scale and the
+    squares then neither overflow nor underflow (the largest rescaled square is 1, so a
+    zero denominator means exactly that every ``u_i`` is 0).
+    """
+    zero = torch.zeros((), dtype=DTYPE, device=u.device)
+    u = torch.where(valid, u, zero)
+    scale = u.abs().amax(dim=0, keepdim=True)
+    safe_scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    w = (u / safe_scale) ** 2
+    num = (w * values).sum(dim=0)
+    den = w.sum(dim=0)
+    return torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), zero)
+
+
+# --------------------------------------------------------------------------- weights
+
+
+def discounts(
+    T: int, gamma: float, dtype: torch.dtype = DTYPE, device: torch.device | str | None = None
+) -> torch.Tensor:
+    """Discount factors ``gamma^t`` for ``t = 0 .. T-1``; shape ``[T]`` (``0^0 = 1``)."""
+    return float(gamma) ** torch.arange(int(T), dtype=dtype, device=device)
+
+
+def per_decision_weights(logratio_NT: torch.Tensor, mask_NT: torch.Tensor) -> torch.Tensor:
+    """Per-decision importance weights ``rho(i, 0:t)``; shape ``[N, T]``.
+
+    ``rho[i, t] = prod_{l<=t} pi(a_il|s_il) / pi_b(a_il|s_il)
+    = exp(sum_{l<=t} mask[i,l] * logratio[i,l])`` -- a ``cumsum`` in log space, then
+    ``exp``. Padding positions are set to 0.
+    """
+    mask = _bool_mask(mask_NT)
+    lr = _masked(logratio_NT, mask, "logratio_NT")
+    rho = torch.exp(torch.cumsum(lr, dim=1))
+    return torch.where(mask, rho, torch.zeros((), dtype=DTYPE, device=rho.device))
+
+
+def trajectory_weights(logratio_NT: torch.Tensor, mask_NT: torch.Tensor) -> torch.Tensor:
+    """Whole-trajectory importance weights ``rho_i = exp(sum_t mask[i,t] logratio[i,t])``.
+
+    Shape ``[N]``; the product of the per-step ratios over the valid steps of each
+    trajectory (1 for an empty trajectory).
+    """
+    mask = _bool_mask(mask_NT)
+    return torch.exp(_masked(logratio_NT, mask, "logratio_NT").sum(dim=1))
+
+
+def ess(rho_N: torch.Tensor) -> torch.Tensor:
+    """Effective sample size ``(sum_i rho_i)^2 / sum_i rho_i^2``; 0-dim float64 tensor.
+
+    Scale invariant; computed after dividing by ``max_i |rho_i|`` so that huge or tiny
+    weights do not overflow/underflow. Equals N for equal weights, 1 for a single
+    nonzero weight; defined as 0 when every weight is 0 (no effective sample).
+    """
+    rho = torch.as_tensor(rho_N).to(DTYPE).reshape(-1)
+    scale = rho.abs().amax() if rho.numel() else torch.zeros((), dtype=DTYPE)
+    safe = torch.where(scale > 0, scale, torch.ones_like(scale))
+    r = rho / safe
+    den = (r**2).sum()
+    return torch.where(den > 0, r.sum() ** 2 / torch.where(den > 0, den, torch.ones_like(den)),
+                       torch.zeros_like(den))
+
+
+# --------------------------------------------------------------------------- MVG
+
+
+def mvg_coefficients(
+    rho_NT: torch.Tensor, q_NT: torch.Tensor, mask_NT: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """Coefficients ``c[i,t] = gamma^t rho(i,0:t) Q[i,t] mask[i,t] / N``; shape ``[N, T]``.
+
+    The MVG is ``g = sum_{i,t} c[i,t] score[i,t]``; a tabular policy can scatter ``c``
+    into its sparse score instead of building a dense ``[N, T, P]`` score.
+    """
+    mask = _bool_mask(mask_NT)
+    N, T = mask.shape
+    rho = _masked(rho_NT, mask, "rho_NT")
+    q = _masked(q_NT, mask, "q_NT")
+    disc = discounts(T, gamma, device=mask.device)
+    return disc.unsqueeze(0) * rho * q / max(N, 1)
+
+
+def mvg(
+    score_NTP: torch.Tensor,
+    rho_NT: torch.Tensor,
+    q_NT: torch.Tensor,
+    mask_NT: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """Model-Value-based Gradient (SPEC step 4, sample version of Eq. 1); shape ``[P]``.
+
+    ``g = (1/N) sum_i sum_t gamma^t rho(i,0:t) score[i,t] Q[i,t]``
+    ``  = einsum('nt,ntp->p', mvg_coefficients(...), masked score)``.
+    ``rho_NT`` are the per-decision weights (:func:`per_decision_weights`).
+    """
+    mask = _bool_mask(mask_NT)
+    score = _masked(score_NTP, mask, "score_NTP")
+    c = mvg_coefficients(rho_NT, q_NT, mask, gamma)
+    return torch.einsum("nt,ntp->p", c, score)
+
+
+# --------------------------------------------------------------------------- REINFORCE
+
+
+def reinforce_optimal_baseline(
+    G_NP: torch.Tensor, R_N: torch.Tensor, rho_N: torch.Tensor
+) -> torch.Tensor:
+    """Component-wise variance-minimising REINFORCE baseline; shape ``[P]``.
+
+    ``b_j = sum_i (rho_i G_ij)^2 R_i / sum_i (rho_i G_ij)^2`` (0 where the denominator
+    is 0), with ``G_i`` the summed score ``[N, P]``, ``R_i`` the discounted return ``[N]``
+    and ``rho_i`` the whole-trajectory weight ``[N]``. It minimises, for each j, the
+    empirical second moment ``sum_i (rho_i G_ij (R_i - b_j))^2``.
+    """
+    G = torch.as_tensor(G_NP).to(DTYPE)
+    R = torch.as_tensor(R_N, device=G.device).to(DTYPE)
+    rho = torch.as_tensor(rho_N, device=G.device).to(DTYPE)
+    u = rho.unsqueeze(1) * G  # [N, P]
+    return _weighted_mean_over_batch(u, R.unsqueeze(1), torch.ones_like(u, dtype=torch.bool))
+
+
+def reinforce(
+    score_NTP: torch.Tensor,
+    logratio_NT: torch.Tensor,
+    rew_NT: torch.Tensor,
+    mask_NT: torch.Tensor,
+    gamma: float,
+    baseline: str = "optimal",
+) -> torch.Tensor:
+    """REINFORCE with trajectory-level importance sampling; shape ``[P]``.
+
+    ``g = (1/N) sum_i rho_i G_i (R_i - b)`` with ``rho_i = rho(i, 0:T_i-1)``
+    (:func:`trajectory_weights`), ``G_i = sum_t score[i,t]`` and
+    ``R_i = sum_t gamma^t r[i,t]``. ``baseline='optimal'`` uses
+    :func:`reinforce_optimal_baseline` (component-wise ``b_j``), ``'none'`` uses b = 0.
+    """
+    _check_baseline(baseline)
+    mask = _bool_mask(mask_NT)
+    N, T = mask.shape
+    score = _masked(score_NTP, mask, "score_NTP")
+    rew = _masked(rew_NT, mask, "rew_NT")
+    rho = trajectory_weights(logratio_NT, mask)  # [N]
+    G = score.sum(dim=1)  # [N, P]
+    R = rew @ discounts(T, gamma, device=mask.device)  # [N]
+    if baseline == "optimal":
+        b = reinforce_optimal_baseline(G, R, rho)  # [P]
+    else:
+        b = torch.zeros(G.shape[1], dtype=DTYPE, device=G.device)
+    return (rho.unsqueeze(1) * G * (R.unsqueeze(1) - b.unsqueeze(0))).sum(dim=0) / max(N, 1)
+
+
+# --------------------------------------------------------------------------- G(PO)MDP
+
+
+def gpomdp_optimal_baseline(
+    Gcum_NTP: torch.Tensor, rew_NT: torch.Tensor, rho_NT: torch.Tensor, mask_NT: torch.Tensor
+) -> torch.Tensor:
+    """Per-time-step component-wise variance-minimising G(PO)MDP baseline; ``[T, P]``.
+
+    ``b[t,j] = sum_i m_it (rho_it G_itj)^2 r_it / sum_i m_it (rho_it G_itj)^2`` over the
+    trajectories still running at t (``m = mask``), 0 where the denominator is 0;
+    ``G_itj = sum_{l<=t} score_ilj`` (cumulative score, ``[N, T, P]``) and
+    ``rho_it = rho(i, 0:t)`` (per-decision weights, ``[N, T]``).
+    """
+    mask = _bool_mask(mask_NT)
+    G = _masked(Gcum_NTP, mask, "Gcum_NTP")
+    r = _masked(rew_NT, mask, "rew_NT")
+    rho = _masked(rho_NT, mask, "rho_NT")
+    u = rho.unsqueeze(-1) * G  # [N, T, P]
+    valid = mask.unsqueeze(-1).expand_as(u)
+    return _weighted_mean_over_batch(u, r.unsqueeze(-1), valid)
+
+
+def gpomdp(
+    score_NTP: torch.Tensor,
+    logratio_NT: torch.Tensor,
+    rew_NT: torch.Tensor,
+    mask_NT: torch.Tensor,
+    gamma: float,
+    baseline: str = "optimal",
+) -> torch.Tensor:
+    """G(PO)MDP / PGT with per-decision importance sampling; shape ``[P]``.
+
+    ``g_j = (1/N) sum_i sum_t m_it rho(i,0:t) gamma^t (r_it - b_tj) G_itj`` with the
+    cumulative score ``G_it = sum_{l<=t} score_il`` (a ``cumsum`` along T).
+    ``baseline='optimal'`` uses :func:`gpomdp_optimal_baseline` (``b[t, j]``), ``'none'``
+    uses b = 0.
+    """
+    _check_baseline(baseline)
+    mask = _bool_mask(mask_NT)
+    N, T = mask.shape
+    score = _masked(score_NTP, mask, "score_NTP")
+    rew = _masked(rew_NT, mask, "rew_NT")
+    rho = per_decision_weights(logratio_NT, mask)  # [N, T], 0 on padding
+    Gcum = torch.cumsum(score, dim=1)  # [N, T, P]
+    if baseline == "optimal":
+        b = gpomdp_optimal_baseline(Gcum, rew, rho, mask)  # [T, P]
+    else:
+        b = torch.zeros(T, score.shape[2], dtype=DTYPE, device=score.device)
+    coef = rho * discounts(T, gamma, device=mask.device).unsqueeze(0)  # [N, T], 0 on padding
+    adv = rew.unsqueeze(-1) - b.unsqueeze(0)  # [N, T, P]
+    return torch.einsum("nt,ntp->p", coef, adv * Gcum) / max(N, 1)
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def cosine_similarity(x: torch.Tensor, y: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """``x . y / max(|x| |y|, eps)`` (SPEC, Table 1 protocol); 0-dim float64 tensor.
+
+    Inputs are flattened; a zero vector gives 0.
+    """
+    x = torch.as_tensor(x).to(DTYPE).reshape(-1)
+    y = torch.as_tensor(y, device=x.device).to(DTYPE).reshape(-1)
+    if x.shape != y.shape:
+        raise ValueError(f"x and y must have the same size, got {x.numel()} and {y.numel()}")
+    denom = torch.clamp(torch.linalg.vector_norm(x) * torch.linalg.vector_norm(y), min=eps)
+    return torch.dot(x, y) / denom

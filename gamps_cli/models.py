@@ -1,0 +1,142 @@
+"""Transition-model classes: weighted-likelihood fit, log-probabilities, batched sampling.
+
+The fit maximises ``sum_{i,t} w[i,t] log p(s[i,t+1] | s[i,t], a[i,t])`` (Eq. 2) with
+normalised weights ``w``; ML is the special case ``w = 1 / #transitions``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from envs import gridworld as gw
+from gamps_cli.data import TrajectoryBatch
+
+DTYPE = torch.float64
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Outcome of a weighted fit."""
+
+    loss: float
+    """Weighted negative log-likelihood at the optimum (weights sum to one)."""
+    iterations: int
+    """Optimiser iterations (EM steps, epochs)."""
+    converged: bool
+
+
+class TransitionModel(ABC):
+    """A parametric model p_hat(s' | s, a).
+
+    Contract: ``fit`` maximises the weighted log-likelihood of the batch's real transitions
+    in place (starting from the current parameters, so a refit warm-starts) and returns the
+    weighted NLL; ``log_prob`` is batched over any leading shape; ``state_dict`` /
+    ``load_state_dict`` round-trip every parameter as plain lists (JSON-safe).
+    """
+
+    kind: str
+
+    @abstractmethod
+    def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult: ...
+
+    @abstractmethod
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor: ...
+
+    @abstractmethod
+    def state_dict(self) -> dict[str, Any]: ...
+
+    @abstractmethod
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+    def weighted_nll(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> float:
+        """``-sum w log p_hat`` over the batch's real transitions."""
+        lp = self.log_prob(batch.obs_NT, batch.act_NT, batch.next_obs_NT)
+        return float(-(torch.where(batch.mask_NT, lp, torch.zeros_like(lp)) * weights_NT).sum())
+
+
+class GridworldEffectModel(TransitionModel):
+    """``p_hat(m | s, a) = softmax(W[a])`` over the 5 movement effects (SPEC §2).
+
+    The next state is ``MOVE[s, m]`` with the env's known geometry, so
+    ``p_hat(s' | s, a) = sum_m p_hat(m | a) 1[s' = MOVE[s, m]]``; one effect table for all
+    states means the class can represent only one of the two areas.
+
+    The fit is expectation-maximisation on the effect probabilities (the weighted
+    log-likelihood is concave in them, so EM reaches the global maximum); transitions are
+    first pooled into (action, set of consistent effects) groups, so each EM step costs
+    O(#groups) whatever the dataset size.
+    """
+
+    kind = "gridworld-effects"
+
+    def __init__(self, W: torch.Tensor | None = None, *, max_iter: int = 10_000, tol: float = 1e-14) -> None:
+        self.W = torch.zeros(gw.N_ACTIONS, gw.N_EFFECTS, dtype=DTYPE) if W is None else torch.as_tensor(W, dtype=DTYPE)
+        self.max_iter = max_iter
+        self.tol = tol
+
+    def effect_probs(self) -> torch.Tensor:
+        """``p_hat(m | a)``, ``[A, M]``."""
+        return torch.softmax(self.W, dim=-1)
+
+    def transition_tensor(self) -> torch.Tensor:
+        """``P_hat[s, a, s']`` for DP (goal absorbing, as in the geometry)."""
+        return gw.effects_to_transitions(self.effect_probs())
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        return torch.log(self.transition_tensor()[obs.long(), act.long(), next_obs.long()])
+
+    def most_likely_next(self) -> torch.Tensor:
+        """``argmax_{s'} p_hat(s' | s, a)``, ``[S, A]`` (ties: the lowest state index)."""
+        return self.transition_tensor().argmax(-1)
+
+    @staticmethod
+    def consistent_effects(obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """``C[..., m] = 1[MOVE[s, m] == s']``: the effects that explain each transition."""
+        move = torch.as_tensor(gw.MOVE)
+        return move[obs.long()] == next_obs.long()[..., None]
+
+    def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
+        m = batch.mask_NT
+        act = batch.act_NT[m].long()
+        cons = self.consistent_effects(batch.obs_NT[m], batch.next_obs_NT[m])
+        if not bool(cons.any(-1).all()):
+            raise ValueError("a transition is not explained by any movement effect: not gridworld data")
+        w = weights_NT[m].to(DTYPE)
+        # Pool into groups (action, consistent-effect pattern): 4 x 2^5 at most.
+        code = (cons.long() * (2 ** torch.arange(gw.N_EFFECTS))).sum(-1)
+        key = act * 32 + code
+        pooled = torch.zeros(gw.N_ACTIONS * 32, dtype=DTYPE).index_add_(0, key, w)
+        keys = torch.nonzero(pooled > 0).squeeze(1)
+        gw_, ga = pooled[keys], keys // 32
+        gc = ((keys % 32)[:, None] // (2 ** torch.arange(gw.N_EFFECTS))) % 2 == 1  # [G, M]
+        p = self.effect_probs().clone()
+
+        def nll(p: torch.Tensor) -> float:
+            return -float((gw_ * torch.log((p[ga] * gc).sum(-1))).sum())
+
+        loss, converged, it = nll(p), False, 0
+        for it in range(1, self.max_iter + 1):
+            resp = p[ga] * gc
+            resp = resp / resp.sum(-1, keepdim=True)
+            counts = torch.zeros_like(p).index_add_(0, ga, resp * gw_[:, None])
+            tot = counts.sum(-1, keepdim=True)
+            p = torch.where(tot > 0, counts / tot.clamp_min(1e-300), p)
+            new_loss = nll(p)
+            # EM never increases the NLL; stop when an iteration no longer lowers it.
+            if loss - new_loss <= self.tol:
+                loss, converged = new_loss, True
+                break
+            loss = new_loss
+        self.W = torch.log(p.clamp_min(1e-300))
+        return FitResult(loss=nll(self.effect_probs()), iterations=it, converged=converged)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "W": self.W.tolist()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.W = torch.tensor(np.asarray(state["W"], dtype=np.float64))

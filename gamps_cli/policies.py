@@ -1,0 +1,132 @@
+"""Policy classes: log-probabilities, per-sample scores and their norms.
+
+A policy holds one flat float64 parameter vector ``theta`` (``[P]``); every method is
+batched over any leading shape of observations and actions. Scores are closed-form
+(tested against autograd in ``tests/test_policies.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+
+import numpy as np
+import torch
+
+DTYPE = torch.float64
+
+
+def lq_norm(x: torch.Tensor, q: float, dim: int = -1) -> torch.Tensor:
+    """The L^q norm along ``dim``; ``q = inf`` gives the max-abs norm."""
+    if math.isinf(q):
+        return x.abs().amax(dim=dim)
+    return torch.linalg.vector_norm(x, ord=q, dim=dim)
+
+
+class Policy(ABC):
+    """A differentiable stochastic policy pi_theta(a | s).
+
+    Contract:
+    - ``theta`` is a flat float64 tensor of ``n_params`` entries; ``with_params`` returns a
+      copy of the policy at other parameters (the class's structure is kept).
+    - ``log_prob(obs, act)`` has the leading shape of ``act`` and depends on the sample
+      only elementwise (its value for one sample does not depend on the batch it is in:
+      importance ratios of the behaviour policy against itself are exactly 1).
+    - ``score(obs, act)`` is ``grad_theta log pi(act | obs)`` per sample, ``[..., P]``.
+    - ``weighted_score_sum(obs, act, c) = sum_n c_n score_n`` (``[P]``), which subclasses
+      may compute without materialising the dense scores.
+    """
+
+    theta: torch.Tensor
+
+    @property
+    def n_params(self) -> int:
+        return int(self.theta.numel())
+
+    @abstractmethod
+    def with_params(self, theta: torch.Tensor) -> "Policy":
+        """The same policy class at parameters ``theta``."""
+
+    @abstractmethod
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """log pi(act | obs), one value per sample."""
+
+    @abstractmethod
+    def score(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Per-sample scores ``[..., P]``."""
+
+    @abstractmethod
+    def sample(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """One action per observation."""
+
+    def score_norm(self, obs: torch.Tensor, act: torch.Tensor, q: float = 2.0) -> torch.Tensor:
+        """``|| grad_theta log pi(act | obs) ||_q`` over all parameters, per sample."""
+        return lq_norm(self.score(obs, act), q)
+
+    def weighted_score_sum(self, obs: torch.Tensor, act: torch.Tensor, coeff: torch.Tensor) -> torch.Tensor:
+        """``sum_n coeff_n * score_n`` over all samples: a ``[P]`` vector."""
+        s = self.score(obs, act).reshape(-1, self.n_params)
+        return coeff.reshape(-1).to(DTYPE) @ s
+
+
+class TabularSoftmaxPolicy(Policy):
+    """Softmax over ``n_actions`` with logits ``theta[s, :]`` (linear in the one-hot state).
+
+    ``theta`` is stored flat, row-major: entry ``s * n_actions + a``.
+    """
+
+    def __init__(self, logits: torch.Tensor) -> None:
+        logits = torch.as_tensor(logits, dtype=DTYPE)
+        if logits.dim() != 2:
+            raise ValueError(f"tabular logits must be [S, A], got shape {tuple(logits.shape)}")
+        self.n_states, self.n_actions = logits.shape
+        self.theta = logits.reshape(-1).clone()
+
+    def with_params(self, theta: torch.Tensor) -> "TabularSoftmaxPolicy":
+        return TabularSoftmaxPolicy(theta.reshape(self.n_states, self.n_actions))
+
+    @property
+    def logits(self) -> torch.Tensor:
+        """``[S, A]`` view of ``theta``."""
+        return self.theta.reshape(self.n_states, self.n_actions)
+
+    def log_table(self) -> torch.Tensor:
+        """``log pi(a | s)`` for every state and action, ``[S, A]``."""
+        return torch.log_softmax(self.logits, dim=-1)
+
+    def probs(self) -> torch.Tensor:
+        """``pi(a | s)``, ``[S, A]``."""
+        return torch.softmax(self.logits, dim=-1)
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.log_table()[obs.long(), act.long()]
+
+    def _score_rows(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """The non-zero row of each score: ``onehot(a) - pi(. | s)``, ``[..., A]``."""
+        onehot = torch.nn.functional.one_hot(act.long(), self.n_actions).to(DTYPE)
+        return onehot - self.probs()[obs.long()]
+
+    def score(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        rows = self._score_rows(obs, act)
+        dense = torch.zeros(*obs.shape, self.n_states, self.n_actions, dtype=DTYPE)
+        dense.scatter_(-2, obs.long()[..., None, None].expand(*obs.shape, 1, self.n_actions), rows.unsqueeze(-2))
+        return dense.reshape(*obs.shape, self.n_params)
+
+    def score_norm(self, obs: torch.Tensor, act: torch.Tensor, q: float = 2.0) -> torch.Tensor:
+        return lq_norm(self._score_rows(obs, act), q)
+
+    def weighted_score_sum(self, obs: torch.Tensor, act: torch.Tensor, coeff: torch.Tensor) -> torch.Tensor:
+        rows = self._score_rows(obs, act).reshape(-1, self.n_actions) * coeff.reshape(-1, 1).to(DTYPE)
+        out = torch.zeros(self.n_states, self.n_actions, dtype=DTYPE)
+        out.index_add_(0, obs.reshape(-1).long(), rows)
+        return out.reshape(-1)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        probs = self.probs()[obs.long()].reshape(-1, self.n_actions)
+        return torch.multinomial(probs, 1, generator=generator).reshape(obs.shape)
+
+    def sample_np(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Inverse-CDF sampling with a numpy generator (one uniform per observation)."""
+        cum = np.cumsum(self.probs().numpy(), axis=-1)[obs]
+        u = rng.random(obs.shape)
+        return np.minimum((u[..., None] >= cum).sum(-1), self.n_actions - 1)

@@ -1,0 +1,104 @@
+"""Transition weights for model learning (SPEC §1, step 1).
+
+- ML: ``w[i, t] = 1`` on every real transition.
+- Gradient-aware (Eq. 2): ``w[i, t] = gamma^t rho(i, 0:t) sum_{l<=t} ||score(i, l)||_q``,
+  with the per-decision importance weight ``rho`` of the current policy against the
+  behaviour policy, in log space.
+
+Weights are normalised to sum to one before a fit (:func:`normalise`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from gamps_cli.data import TrajectoryBatch
+from gamps_cli.errors import InvalidValueError
+from gamps_cli.gradients import ess, per_decision_weights, trajectory_weights
+from gamps_cli.policies import Policy
+
+WEIGHTINGS = ("ml", "gamps")
+
+__all__ = [
+    "WEIGHTINGS",
+    "check_weighting",
+    "parse_q",
+    "log_ratios",
+    "importance_weights",
+    "trajectory_importance",
+    "ml_weights",
+    "gradient_aware_weights",
+    "transition_weights",
+    "normalise",
+    "ess",
+]
+
+
+def check_weighting(name: str) -> str:
+    if name not in WEIGHTINGS:
+        raise InvalidValueError(f"unknown weighting {name!r}: use one of {', '.join(WEIGHTINGS)}")
+    return name
+
+
+def parse_q(value: str | float) -> float:
+    """The norm order q: a number >= 1 or 'inf'."""
+    try:
+        q = float(value)
+    except (TypeError, ValueError):
+        raise InvalidValueError(f"invalid q {value!r}: give a number >= 1 or 'inf'") from None
+    if math.isnan(q) or q < 1:
+        raise InvalidValueError(f"invalid q {value!r}: the score norm needs q >= 1 (or 'inf')")
+    return q
+
+
+def log_ratios(policy: Policy, batch: TrajectoryBatch) -> torch.Tensor:
+    """``log pi(a|s) - log pi_b(a|s)`` per step, zero on padding."""
+    lr = policy.log_prob(batch.obs_NT, batch.act_NT) - batch.logp_b_NT
+    return torch.where(batch.mask_NT, lr, torch.zeros_like(lr))
+
+
+def importance_weights(policy: Policy, batch: TrajectoryBatch) -> torch.Tensor:
+    """Per-decision importance weights ``rho(i, 0:t)``, ``[N, T]`` (0 on padding)."""
+    return per_decision_weights(log_ratios(policy, batch), batch.mask_NT)
+
+
+def trajectory_importance(policy: Policy, batch: TrajectoryBatch) -> torch.Tensor:
+    """Whole-trajectory importance weights ``rho(i, 0:T_i)``, ``[N]``."""
+    return trajectory_weights(log_ratios(policy, batch), batch.mask_NT)
+
+
+def ml_weights(batch: TrajectoryBatch) -> torch.Tensor:
+    """Maximum-likelihood weighting: one on every real transition."""
+    return batch.mask_NT.to(torch.float64)
+
+
+def gradient_aware_weights(
+    policy: Policy, batch: TrajectoryBatch, gamma: float, q: float = 2.0
+) -> torch.Tensor:
+    """The GAMPS weights of Eq. 2, ``[N, T]`` (unnormalised, 0 on padding)."""
+    mask = batch.mask_NT
+    norms = policy.score_norm(batch.obs_NT, batch.act_NT, q)
+    norms = torch.where(mask, norms, torch.zeros_like(norms))
+    disc = gamma ** torch.arange(batch.horizon, dtype=torch.float64)
+    return disc * importance_weights(policy, batch) * norms.cumsum(1) * mask
+
+
+def transition_weights(
+    weighting: str, policy: Policy, batch: TrajectoryBatch, gamma: float, q: float = 2.0
+) -> torch.Tensor:
+    """Normalised weights of the named weighting (``ml`` or ``gamps``)."""
+    check_weighting(weighting)
+    w = ml_weights(batch) if weighting == "ml" else gradient_aware_weights(policy, batch, gamma, q)
+    return normalise(w)
+
+
+def normalise(w_NT: torch.Tensor) -> torch.Tensor:
+    """Weights scaled to sum to one (the argmax of the weighted likelihood is unchanged)."""
+    total = w_NT.sum()
+    if not torch.isfinite(total) or total <= 0:
+        raise InvalidValueError(
+            f"the transition weights sum to {float(total)}: the policy has left the data's support"
+        )
+    return w_NT / total
