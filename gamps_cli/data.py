@@ -91,7 +91,7 @@ class TrajectoryBatch:
             raise CorruptArtifactError(f"{source} has duplicate or missing time steps")
 
         def pad(values: np.ndarray) -> torch.Tensor:
-            v = torch.as_tensor(values)
+            v = torch.from_numpy(np.array(values, copy=True))
             out = torch.zeros((n, horizon) + tuple(v.shape[1:]), dtype=v.dtype)
             out[traj, t] = v
             return out

@@ -1,0 +1,43 @@
+"""The `gamps` command line: one module per stage, each thin (parse, call the library, print)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from gamps_cli.cli import collect as _collect
+from gamps_cli.cli import evaluate as _evaluate
+from gamps_cli.cli import fit as _fit
+from gamps_cli.cli import ls as _ls
+from gamps_cli.cli import report as _report
+from gamps_cli.cli.common import Globals
+
+app = typer.Typer(
+    name="gamps",
+    help="Gradient-Aware Model-based Policy Search: collect data, fit models, evaluate gradients, report.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+@app.callback()
+def _main(
+    ctx: typer.Context,
+    db: Annotated[Optional[str], typer.Option("--db", envvar="GAMPS_DB", help="SQLAlchemy URL of the results database [default: sqlite:///HOME/gamps.db].")] = None,
+    home: Annotated[Optional[str], typer.Option("--home", envvar="GAMPS_HOME", help="Directory of the artifact files (datasets, models) [default: ./gamps-results].")] = None,
+    experiments: Annotated[Optional[str], typer.Option("--experiments", envvar="GAMPS_EXPERIMENTS", help="Path of experiments.toml [default: ./experiments.toml, else the packaged one].")] = None,
+) -> None:
+    ctx.obj = Globals(db=db, home=home, experiments=experiments)
+
+
+app.command("collect")(_collect.collect)
+app.command("fit-model")(_fit.fit_model)
+app.command("evaluate-gradient")(_evaluate.evaluate_gradient)
+app.command("ls")(_ls.ls)
+app.add_typer(_report.app, name="report")
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,58 @@
+"""`gamps collect`: behaviour-policy trajectories to Parquet."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from gamps_cli import pipeline
+from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
+from gamps_cli.config import get_experiment
+from gamps_cli.domains import check_positive, domain_names, get_domain
+from gamps_cli.errors import InvalidValueError
+
+
+@handle_errors
+def collect(
+    ctx: typer.Context,
+    env: Annotated[Optional[str], typer.Argument(help=f"Env: {', '.join(domain_names())} (or its Gymnasium id). Default: the experiment's.")] = None,
+    n: Annotated[Optional[int], typer.Option("--n", help="Training trajectories per dataset.")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="One dataset with this data seed.")] = None,
+    seeds: Annotated[Optional[int], typer.Option("--seeds", help="K datasets with data seeds 0..K-1.")] = None,
+    validation: Annotated[Optional[int], typer.Option("--validation", help="Held-out trajectories per seed, from an independent stream (default: same as --n on the gridworld, 0 elsewhere; 0 skips).")] = None,
+    policy_seed: Annotated[Optional[int], typer.Option("--policy-seed", help="Seed of the behaviour policy's random part.")] = None,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Take env, n, runs, validation and policy seed from this experiments.toml entry.")] = None,
+    fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
+) -> None:
+    """Collect behaviour-policy trajectories and store them as Parquet datasets.
+
+    Reads: experiments.toml (with --experiment). Writes: one Parquet file per dataset under
+    GAMPS_HOME/datasets and a row in the `datasets` table (sha256, config, seed, code
+    version). Prints: the dataset ids (existing datasets with the same settings are reused,
+    marked created = False).
+
+    Example: gamps collect gridworld --n 1000 --seeds 10
+    """
+    g = globals_of(ctx)
+    exp = get_experiment(experiment, g.experiments) if experiment else None
+    if env is None and exp is None:
+        raise InvalidValueError(f"no env given: name one of {', '.join(domain_names())} or pass --experiment")
+    domain = get_domain(env or exp.env)
+    n = n if n is not None else (exp.n_trajectories if exp else None)
+    if n is None:
+        raise InvalidValueError("--n is required (the number of trajectories), e.g. --n 1000")
+    check_positive("--n", n)
+    if seed is not None and seeds is not None:
+        raise InvalidValueError("give --seed S or --seeds K, not both")
+    if seeds is not None:
+        check_positive("--seeds", seeds)
+    seed_list = [seed] if seed is not None else list(range(seeds if seeds is not None else (exp.runs if exp else 1)))
+    if validation is None:
+        validation = exp.n_validation if exp else (n if domain.name == "gridworld" else 0)
+    pseed = policy_seed if policy_seed is not None else (exp.policy_seed if exp else 0)
+    store = g.store()
+    with progress(f"collect {domain.name}", len(seed_list)) as bar:
+        made = pipeline.collect(store, domain, n=n, seeds=seed_list, n_validation=validation, policy_seed=pseed,
+                                advance=lambda _: bar.advance(bar.task_ids[0]))
+    emit_rows([m.as_dict() for m in made], fmt, title="datasets")

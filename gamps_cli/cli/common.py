@@ -1,0 +1,118 @@
+"""Shared CLI plumbing: the global store options, error reporting, output formats."""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import sys
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any, Callable, Iterable
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from gamps_cli.errors import GampsError
+from gamps_cli.store import Store
+
+out = Console(soft_wrap=True)
+err = Console(stderr=True, soft_wrap=True)
+
+
+class Format(str, Enum):
+    text = "text"
+    json = "json"
+    csv = "csv"
+
+
+@dataclass
+class Globals:
+    db: str | None = None
+    home: str | None = None
+    experiments: str | None = None
+    _store: Store | None = None
+
+    def store(self) -> Store:
+        if self._store is None:
+            self._store = Store.open(self.db, self.home)
+        return self._store
+
+
+def globals_of(ctx: typer.Context) -> Globals:
+    obj = ctx.find_root().obj
+    if not isinstance(obj, Globals):
+        obj = Globals()
+        ctx.find_root().obj = obj
+    return obj
+
+
+def handle_errors(fn: Callable) -> Callable:
+    """Turn library errors into a one-line message on stderr and a non-zero exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except GampsError as e:
+            err.print(f"error: {e}", markup=False, highlight=False)
+            raise typer.Exit(e.exit_code) from None
+        except KeyboardInterrupt:
+            err.print("interrupted", markup=False)
+            raise typer.Exit(130) from None
+
+    return wrapper
+
+
+def progress(description: str, total: int) -> Progress:
+    """A rich progress bar on stderr (hidden when stderr is not a terminal)."""
+    p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                 console=err, transient=False, disable=not sys.stderr.isatty())
+    p.add_task(description, total=total)
+    return p
+
+
+def emit_rows(rows: list[dict[str, Any]], fmt: Format, title: str | None = None, columns: Iterable[str] | None = None) -> None:
+    """Print rows as a rich table (text), JSON or CSV on stdout."""
+    cols = list(columns) if columns else _columns(rows)
+    if fmt is Format.json:
+        sys.stdout.write(json.dumps(rows, indent=2, default=_json_default) + "\n")
+    elif fmt is Format.csv:
+        import csv
+
+        w = csv.DictWriter(sys.stdout, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+    else:
+        t = Table(title=title)
+        for c in cols:
+            t.add_column(c)
+        for r in rows:
+            t.add_row(*[_cell(r.get(c)) for c in cols])
+        out.print(t)
+
+
+def _columns(rows: list[dict[str, Any]]) -> list[str]:
+    cols: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    return cols
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.6g}"
+    return str(v)
+
+
+def _json_default(v: Any):
+    if hasattr(v, "item"):
+        return v.item()
+    return str(v)

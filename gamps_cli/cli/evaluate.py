@@ -1,0 +1,43 @@
+"""`gamps evaluate-gradient`: model accuracy, Q error, gradient cosine similarity."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from gamps_cli import pipeline
+from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
+from gamps_cli.cli.fit import experiment_datasets
+from gamps_cli.config import get_experiment
+
+
+@handle_errors
+def evaluate_gradient(
+    ctx: typer.Context,
+    model_ids: Annotated[Optional[list[int]], typer.Argument(help="Model ids (default: every model not yet evaluated).")] = None,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Every model fitted on this experiment's datasets.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Recompute evaluations that exist.")] = False,
+    fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
+) -> None:
+    """Evaluate fitted models at the behaviour policy (gridworld: exact DP).
+
+    Metrics: accuracy on the validation set, Q MSE (DP under the model vs the true
+    dynamics, over all 25x4 (s, a)), cosine similarity of the MVG estimate with the oracle
+    reference (same estimator, true Q) and with the exact grad J, held-out NLL.
+    Reads: models and datasets from the store. Writes: rows in the `evaluations` table.
+    Prints: the evaluation ids and metrics.
+
+    Example: gamps evaluate-gradient
+    """
+    g = globals_of(ctx)
+    store = g.store()
+    if experiment:
+        exp = get_experiment(experiment, g.experiments)
+        ids = [d.id for d in experiment_datasets(store, exp)]
+        models = store.models(dataset_ids=ids)
+    else:
+        models = pipeline.select_models(store, model_ids)
+    with progress("evaluate", len(models)) as bar:
+        made = pipeline.evaluate_models(store, models, force=force, advance=lambda _: bar.advance(bar.task_ids[0]))
+    emit_rows([m.as_dict() for m in made], fmt, title="evaluations")

@@ -1,0 +1,60 @@
+"""`gamps fit-model`: ML or gradient-aware model fits."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from gamps_cli import pipeline
+from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
+from gamps_cli.config import get_experiment
+from gamps_cli.weighting import WEIGHTINGS, check_weighting, parse_q
+
+
+@handle_errors
+def fit_model(
+    ctx: typer.Context,
+    dataset_ids: Annotated[Optional[list[int]], typer.Argument(help="Training dataset ids (default: every training dataset without such a model).")] = None,
+    weighting: Annotated[str, typer.Option("--weighting", "-w", help=f"Model weighting: {' | '.join(WEIGHTINGS)}.")] = "gamps",
+    q: Annotated[str, typer.Option("--q", help="Order of the score norm in the GAMPS weights (number >= 1 or 'inf').")] = "2",
+    env: Annotated[Optional[str], typer.Option("--env", help="Only datasets of this env (checked against explicit ids).")] = None,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Fit every dataset of this experiment (its env, n, policy seed and runs).")] = None,
+    fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
+) -> None:
+    """Fit a transition model per dataset at the behaviour policy, by weighted likelihood.
+
+    ML weights every transition by 1; GAMPS by gamma^t rho sum_l ||score_l||_q (SPEC §1).
+    Reads: datasets from the store. Writes: a model file under GAMPS_HOME/models and a row
+    in the `models` table (weighting, q, fit loss). Prints: the model ids (existing fits with
+    the same dataset, weighting and q are reused).
+
+    Example: gamps fit-model --weighting ml
+    """
+    g = globals_of(ctx)
+    check_weighting(weighting)
+    qv = parse_q(q)
+    store = g.store()
+    if experiment:
+        exp = get_experiment(experiment, g.experiments)
+        rows = experiment_datasets(store, exp)
+    else:
+        rows = pipeline.select_datasets(store, dataset_ids, env)
+    with progress(f"fit {weighting}", len(rows)) as bar:
+        made = pipeline.fit_models(store, rows, weighting=weighting, q=qv, advance=lambda _: bar.advance(bar.task_ids[0]))
+    emit_rows([m.as_dict() for m in made], fmt, title="models")
+
+
+def experiment_datasets(store, exp):
+    from gamps_cli.domains import get_domain
+
+    domain = get_domain(exp.env)
+    rows = [store.find_dataset(domain.env_id, exp.n_trajectories, s, "train", exp.policy_seed) for s in range(exp.runs)]
+    missing = [s for s, r in zip(range(exp.runs), rows) if r is None]
+    if missing:
+        from gamps_cli.errors import NotFoundError
+
+        raise NotFoundError(
+            f"experiment {exp.name!r} lacks the datasets of seeds {missing}: run `gamps collect --experiment {exp.name}` first"
+        )
+    return rows

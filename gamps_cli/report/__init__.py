@@ -1,0 +1,1 @@
+"""Reports: load results from the store into DataFrames, then render tables or figures."""
