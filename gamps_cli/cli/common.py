@@ -16,7 +16,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from gamps_cli.errors import GampsError
-from gamps_cli.store import Store
 
 out = Console(soft_wrap=True)
 err = Console(stderr=True, soft_wrap=True)
@@ -33,10 +32,12 @@ class Globals:
     db: str | None = None
     home: str | None = None
     experiments: str | None = None
-    _store: Store | None = None
+    _store: Any = None
 
-    def store(self) -> Store:
+    def store(self):
         if self._store is None:
+            from gamps_cli.store import Store
+
             self._store = Store.open(self.db, self.home)
         return self._store
 

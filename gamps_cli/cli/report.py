@@ -11,6 +11,7 @@ import typer
 from rich.table import Table
 
 from gamps_cli.cli.common import globals_of, handle_errors, out
+from gamps_cli.config import get_experiment
 from gamps_cli.domains import get_domain
 from gamps_cli.errors import NotFoundError
 from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame, table1_wide
@@ -30,6 +31,7 @@ class TableFormat(str, Enum):
 def table1(
     ctx: typer.Context,
     n: Annotated[Optional[int], typer.Option("--n", help="Only datasets of this size.")] = None,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Only the runs of this experiments.toml entry (its n, policy seed and seeds).")] = None,
     fmt: Annotated[TableFormat, typer.Option("--format", help="text (rich table), csv, json or markdown.")] = TableFormat.text,
 ) -> None:
     """Table 1: accuracy, Q MSE and gradient cosine of ML vs GAMPS models (mean ± 95% CI).
@@ -40,13 +42,18 @@ def table1(
 
     Example: gamps report table1 --format markdown
     """
-    store = globals_of(ctx).store()
+    g = globals_of(ctx)
+    exp = get_experiment(experiment, g.experiments) if experiment else None
+    store = g.store()
     evals = store.evaluations_frame()
     env_id = get_domain("gridworld").env_id
     if not evals.empty:
         evals = evals[evals["env_id"] == env_id]
         if n is not None:
             evals = evals[evals["n_trajectories"] == n]
+        if exp is not None:
+            evals = evals[(evals["n_trajectories"] == exp.n_trajectories) & (evals["policy_seed"] == exp.policy_seed)
+                          & (evals["seed"] < exp.runs) & (evals["q"] == exp.q)]
     if evals.empty:
         raise NotFoundError("no gridworld evaluations in the store" + (f" with n = {n}" if n else "")
                             + ": run collect, fit-model and evaluate-gradient first")

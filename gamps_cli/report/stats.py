@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import stats
 
 
 def mean_ci(values, confidence: float = 0.95) -> tuple[float, float, int]:
@@ -21,5 +20,7 @@ def mean_ci(values, confidence: float = 0.95) -> tuple[float, float, int]:
         return math.nan, math.nan, 0
     if n == 1:
         return float(x[0]), math.nan, 1
+    from scipy import stats  # imported here: it costs half a second at start-up
+
     half = stats.t.ppf((1 + confidence) / 2, n - 1) * x.std(ddof=1) / math.sqrt(n)
     return float(x.mean()), float(half), n

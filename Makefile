@@ -1,0 +1,35 @@
+# gamps — set-up, tests, reproductions and benchmarks. Every target installs what it needs.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+GAMPS  := $(BIN)/gamps
+
+.PHONY: install test test-slow table1 bench clean
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)  ## create .venv and install gamps with its pinned dependencies
+
+test: $(STAMP)  ## the default test suite (what CI runs)
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)  ## the tests marked slow
+	$(BIN)/python -m pytest -q -m slow
+
+table1: $(STAMP)  ## reproduce Table 1 stage by stage into ./gamps-results
+	$(GAMPS) collect --experiment table1
+	$(GAMPS) fit-model --experiment table1 --weighting ml
+	$(GAMPS) fit-model --experiment table1 --weighting gamps
+	$(GAMPS) evaluate-gradient --experiment table1
+	$(GAMPS) report table1 --experiment table1
+	$(GAMPS) report table1 --experiment table1 --format markdown > gamps-results/table1.md
+
+bench: $(STAMP)  ## timings of the protocols; prints them and saves gamps-results/bench.json
+	$(BIN)/python -m gamps_cli.bench --out gamps-results/bench.json
+
+clean:
+	rm -rf $(VENV) gamps-results .pytest_cache

@@ -1,0 +1,3 @@
+from gamps_cli.cli import main
+
+main()
