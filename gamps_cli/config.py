@@ -62,8 +62,13 @@ _TYPES = {"runs": int, "n_trajectories": int, "n_validation": int, "policy_seed"
 
 
 def experiments_path(path: str | os.PathLike | None = None) -> Path:
-    for cand in (path, os.environ.get("GAMPS_EXPERIMENTS"), "experiments.toml", PACKAGED):
-        if cand and Path(cand).is_file():
+    explicit = path or os.environ.get("GAMPS_EXPERIMENTS")
+    if explicit:
+        if not Path(explicit).is_file():
+            raise ConfigError(f"experiments file {str(explicit)!r} does not exist: fix --experiments / GAMPS_EXPERIMENTS")
+        return Path(explicit)
+    for cand in ("experiments.toml", PACKAGED):
+        if Path(cand).is_file():
             return Path(cand)
     raise ConfigError(f"no experiments.toml found (looked at {path or '.'} and {PACKAGED}): pass --experiments PATH")
 

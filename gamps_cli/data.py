@@ -79,16 +79,17 @@ class TrajectoryBatch:
         """Inverse of :meth:`to_frame`; raises :class:`CorruptArtifactError` on bad tables."""
         missing = [c for c in COLUMNS if c not in df.columns]
         if missing or not _has(df, "state") or not _has(df, "action") or not _has(df, "next_state"):
-            raise CorruptArtifactError(f"{source} lacks the columns {missing or 'state/action/next_state'}")
+            raise CorruptArtifactError(f"{source} lacks the columns {missing or 'state/action/next_state'}: "
+                                       "delete it and rerun the stage that made it")
         traj = df["trajectory"].to_numpy(np.int64)
         t = df["t"].to_numpy(np.int64)
         if len(df) == 0 or traj.min() < 0 or t.min() < 0:
-            raise CorruptArtifactError(f"{source} holds no transitions or negative indices")
+            raise CorruptArtifactError(f"{source} holds no transitions or negative indices: delete it and rerun the stage that made it")
         n, horizon = int(traj.max()) + 1, int(t.max()) + 1
         mask = torch.zeros(n, horizon, dtype=torch.bool)
         mask[traj, t] = True
         if int(mask.sum()) != len(df) or bool((mask[:, 1:] & ~mask[:, :-1]).any()):
-            raise CorruptArtifactError(f"{source} has duplicate or missing time steps")
+            raise CorruptArtifactError(f"{source} has duplicate or missing time steps: delete it and rerun the stage that made it")
 
         def pad(values: np.ndarray) -> torch.Tensor:
             v = torch.from_numpy(np.array(values, copy=True))

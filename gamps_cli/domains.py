@@ -14,6 +14,7 @@ from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import InvalidValueError, UnknownEnvError
 from gamps_cli.models import GridworldEffectModel, TransitionModel
 from gamps_cli.policies import Policy, TabularSoftmaxPolicy
+from gamps_cli.value import evaluate_policy, expected_return
 
 BEHAVIOUR_LOGIT = 20.0
 UPPER_INIT_STD = 0.1
@@ -39,6 +40,19 @@ class Domain(ABC):
     @abstractmethod
     def make_model(self) -> TransitionModel:
         """A fresh transition model of the domain's model class."""
+
+    @abstractmethod
+    def q_values(self, policy: Policy, model: TransitionModel, batch: TrajectoryBatch,
+                 generator: torch.Generator) -> torch.Tensor:
+        """``Q^{pi, p_hat}(s[i,t], a[i,t])`` for every transition of ``batch``, ``[N, T]``."""
+
+    @abstractmethod
+    def evaluate_return(self, policy: Policy, generator: torch.Generator) -> float:
+        """Discounted return of ``policy`` on the real env (exact where possible)."""
+
+    # Optimiser settings of SPEC (Adam): policy learning rate and betas.
+    policy_lr: float
+    policy_betas: tuple[float, float] = (0.9, 0.999)
 
 
 class GridworldDomain(Domain):
@@ -97,8 +111,21 @@ class GridworldDomain(Domain):
             mask_NT=torch.as_tensor(mask),
         )
 
+    policy_lr = 0.2
+    policy_betas = (0.9, 0.999)
+
     def make_model(self) -> GridworldEffectModel:
         return GridworldEffectModel()
+
+    def q_values(self, policy, model, batch, generator=None) -> torch.Tensor:
+        """Exact DP under the model's transition tensor, read at the data's (s, a)."""
+        q_SA, _ = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
+        return q_SA[batch.obs_NT, batch.act_NT]
+
+    def evaluate_return(self, policy, generator=None) -> float:
+        """Exact J from the initial distribution (DP on the true dynamics)."""
+        return float(expected_return(self.true_transitions(), self.rewards(), policy.probs(),
+                                     self.initial_distribution(), self.gamma))
 
     # Exact quantities (tabular only).
     def true_transitions(self) -> torch.Tensor:

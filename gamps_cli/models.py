@@ -34,7 +34,7 @@ class TransitionModel(ABC):
     """A parametric model p_hat(s' | s, a).
 
     Contract: ``fit`` maximises the weighted log-likelihood of the batch's real transitions
-    in place (starting from the current parameters, so a refit warm-starts) and returns the
+    in place (a model may warm-start from its current parameters) and returns the
     weighted NLL; ``log_prob`` is batched over any leading shape; ``state_dict`` /
     ``load_state_dict`` round-trip every parameter as plain lists (JSON-safe).
     """
@@ -66,17 +66,21 @@ class GridworldEffectModel(TransitionModel):
     ``p_hat(s' | s, a) = sum_m p_hat(m | a) 1[s' = MOVE[s, m]]``; one effect table for all
     states means the class can represent only one of the two areas.
 
-    The fit is expectation-maximisation on the effect probabilities (the weighted
-    log-likelihood is concave in them, so EM reaches the global maximum); transitions are
+    The weighted log-likelihood is concave in the effect probabilities and separates over
+    actions, so the fit solves, per action, a concave programme on the 5-simplex: a few
+    expectation-maximisation steps from the uniform table, then SLSQP (scipy) to the
+    optimum. Every fit starts from the uniform table (EM's multiplicative updates cannot
+    revive an effect a previous fit drove to zero; the optimum does not depend on the
+    start). Transitions are
     first pooled into (action, set of consistent effects) groups, so each EM step costs
     O(#groups) whatever the dataset size.
     """
 
     kind = "gridworld-effects"
 
-    def __init__(self, W: torch.Tensor | None = None, *, max_iter: int = 10_000, tol: float = 1e-14) -> None:
+    def __init__(self, W: torch.Tensor | None = None, *, em_steps: int = 50, tol: float = 1e-13) -> None:
         self.W = torch.zeros(gw.N_ACTIONS, gw.N_EFFECTS, dtype=DTYPE) if W is None else torch.as_tensor(W, dtype=DTYPE)
-        self.max_iter = max_iter
+        self.em_steps = em_steps
         self.tol = tol
 
     def effect_probs(self) -> torch.Tensor:
@@ -114,29 +118,54 @@ class GridworldEffectModel(TransitionModel):
         keys = torch.nonzero(pooled > 0).squeeze(1)
         gw_, ga = pooled[keys], keys // 32
         gc = ((keys % 32)[:, None] // (2 ** torch.arange(gw.N_EFFECTS))) % 2 == 1  # [G, M]
-        p = self.effect_probs().clone()
+        p = torch.full((gw.N_ACTIONS, gw.N_EFFECTS), 1.0 / gw.N_EFFECTS, dtype=DTYPE)
 
         def nll(p: torch.Tensor) -> float:
             return -float((gw_ * torch.log((p[ga] * gc).sum(-1))).sum())
 
-        loss, converged, it = nll(p), False, 0
-        for it in range(1, self.max_iter + 1):
+        # A few EM steps from the uniform table bring p near the optimum ...
+        for _ in range(self.em_steps):
             resp = p[ga] * gc
             resp = resp / resp.sum(-1, keepdim=True)
             counts = torch.zeros_like(p).index_add_(0, ga, resp * gw_[:, None])
             tot = counts.sum(-1, keepdim=True)
             p = torch.where(tot > 0, counts / tot.clamp_min(1e-300), p)
-            new_loss = nll(p)
-            # EM never increases the NLL; stop when an iteration no longer lowers it.
-            if loss - new_loss <= self.tol:
-                loss, converged = new_loss, True
-                break
-            loss = new_loss
+        # ... and a sequential quadratic programme per action finishes the job: EM alone
+        # can take 1e5+ steps where effects share ambiguous transitions.
+        converged, iters = True, self.em_steps
+        for a in range(gw.N_ACTIONS):
+            sel = ga == a
+            if not bool(sel.any()):
+                continue
+            row, stat, nit = _solve_simplex_row(gw_[sel].numpy(), gc[sel].numpy().astype(float), p[a].numpy(), self.tol)
+            p[a] = torch.from_numpy(row)
+            converged &= stat < 1e-8
+            iters += nit
         self.W = torch.log(p.clamp_min(1e-300))
-        return FitResult(loss=nll(self.effect_probs()), iterations=it, converged=converged)
+        return FitResult(loss=nll(self.effect_probs()), iterations=iters, converged=bool(converged))
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "W": self.W.tolist()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.W = torch.tensor(np.asarray(state["W"], dtype=np.float64))
+
+
+def _solve_simplex_row(w: np.ndarray, C: np.ndarray, p0: np.ndarray, tol: float):
+    """``max_p sum_g w_g log(C_g . p)`` over the simplex (weights rescaled to sum to one)."""
+    from scipy.optimize import minimize
+
+    w = w / w.sum()
+
+    def f(p):
+        z = np.maximum(C @ p, 1e-300)
+        return -float(w @ np.log(z)), -(C.T @ (w / z))
+
+    res = minimize(f, np.clip(p0, 1e-12, 1.0), jac=True, method="SLSQP", bounds=[(0.0, 1.0)] * C.shape[1],
+                   constraints=[{"type": "eq", "fun": lambda p: p.sum() - 1.0, "jac": lambda p: np.ones_like(p)}],
+                   options={"ftol": tol, "maxiter": 500})
+    p = np.clip(res.x, 0.0, None)
+    p = p / p.sum()
+    # Stationarity in the softmax logits: d f / d W_m = p_m (grad_m - 1) (grad . p = 1).
+    grad = C.T @ (w / np.maximum(C @ p, 1e-300))
+    return p, float(np.abs(p * (grad - 1.0)).max()), int(res.nit)

@@ -55,8 +55,11 @@ def collect(
 
 
 def _collect_one(store, domain, policy, n, seed, role, policy_seed, train_id, out) -> DatasetRow:
-    row = store.find_dataset(domain.env_id, n, seed, role, policy_seed)
+    row = store.find_dataset(domain.env_id, n, seed, role, policy_seed, train_id)
     created = row is None
+    if not created and not store.artifact_ok(row):
+        # The file is missing or corrupt: the data are a function of the seed, so make them again.
+        store.restore_artifact(row, store.dataset_bytes(domain.collect(policy, n, data_rng(seed, role))))
     if created:
         batch = domain.collect(policy, n, data_rng(seed, role))
         config = {"env": domain.env_id, "n": n, "seed": seed, "role": role, "policy_seed": policy_seed,
@@ -91,6 +94,9 @@ def fit_models(
     for ds in datasets:
         row = store.find_model(ds.id, weighting, q)
         created = row is None
+        if not created and not store.artifact_ok(row):
+            store.delete_model(row.id)  # its file is missing or corrupt: fit it again
+            row, created = None, True
         if created:
             domain = get_domain(ds.env_id)
             batch = store.load_dataset(ds)

@@ -97,7 +97,8 @@ class Meta(Base):
 
 class DatasetRow(Provenance, Base):
     __tablename__ = "datasets"
-    __table_args__ = (sa.UniqueConstraint("env_id", "n_trajectories", "seed", "role", "policy_seed"),)
+    # A validation set belongs to one training set (train_id); training sets have none.
+    __table_args__ = (sa.UniqueConstraint("env_id", "n_trajectories", "seed", "role", "policy_seed", "train_id"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     env_id: Mapped[str] = mapped_column(String(80), index=True)
     role: Mapped[str] = mapped_column(String(16))  # train | validation
@@ -142,7 +143,7 @@ class RunRow(Provenance, Base):
     status: Mapped[str] = mapped_column(String(16), default="running")  # running|finished|failed|interrupted
     reason: Mapped[str | None] = mapped_column(String(1024))
     iterations_done: Mapped[int] = mapped_column(default=0)
-    checkpoint_path: Mapped[str | None] = mapped_column(String(512))
+    checkpoint: Mapped[bytes | None] = mapped_column(sa.LargeBinary)  # torch.save of the loop state, written with its iteration
     finished_at: Mapped[dt.datetime | None]
 
 
@@ -195,7 +196,10 @@ class Store:
 
     def __init__(self, url: str, home: Path) -> None:
         self.url, self.home = url, Path(home)
-        self.home.mkdir(parents=True, exist_ok=True)
+        try:
+            self.home.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise SchemaError(f"cannot use {str(self.home)!r} as the artifact directory ({e.strerror}): pass --home DIR (or GAMPS_HOME) naming a writable directory") from None
         try:
             self.engine = sa.create_engine(url)
         except (sa.exc.ArgumentError, ImportError, ValueError) as e:
@@ -229,11 +233,17 @@ class Store:
             )
         with self.session() as s:
             row = s.get(Meta, "schema_version")
-        version = int(row.value) if row else None
-        if version != SCHEMA_VERSION or not ours <= names:
+        raw = row.value if row else None
+        version = int(raw) if raw is not None and raw.isdigit() else raw
+        if version != SCHEMA_VERSION:
             raise SchemaError(
-                f"database {self.url!r} has schema version {version}, this gamps expects {SCHEMA_VERSION}: "
+                f"database {self.url!r} has schema version {version!r}, this gamps expects {SCHEMA_VERSION}: "
                 "use a store made by this version (a new --db path) or the matching gamps release"
+            )
+        if not ours <= names:
+            raise SchemaError(
+                f"database {self.url!r} lacks the tables {', '.join(sorted(ours - names))}: it is damaged; "
+                "restore it from a copy or start a new store (a new --db path)"
             )
 
     @contextmanager
@@ -258,14 +268,17 @@ class Store:
         return data
 
     # -- datasets -------------------------------------------------------------
-    def find_dataset(self, env_id: str, n: int, seed: int, role: str, policy_seed: int) -> DatasetRow | None:
+    def find_dataset(self, env_id: str, n: int, seed: int, role: str, policy_seed: int,
+                     train_id: int | None = None) -> DatasetRow | None:
+        """The dataset with these settings (a validation set: the one of training set ``train_id``)."""
+        q = sa.select(DatasetRow).where(
+            DatasetRow.env_id == env_id, DatasetRow.n_trajectories == n, DatasetRow.seed == seed,
+            DatasetRow.role == role, DatasetRow.policy_seed == policy_seed,
+        )
+        if role == "validation":
+            q = q.where(DatasetRow.train_id == train_id)
         with self.session() as s:
-            return s.scalars(
-                sa.select(DatasetRow).where(
-                    DatasetRow.env_id == env_id, DatasetRow.n_trajectories == n, DatasetRow.seed == seed,
-                    DatasetRow.role == role, DatasetRow.policy_seed == policy_seed,
-                )
-            ).first()
+            return s.scalars(q.order_by(DatasetRow.id)).first()
 
     def add_dataset(
         self, batch: TrajectoryBatch, *, env_id: str, seed: int, role: str, policy_seed: int,
@@ -273,9 +286,7 @@ class Store:
     ) -> DatasetRow:
         """Insert the row, write the Parquet file atomically, record its sha256 -- in one
         transaction (a failure leaves neither row nor file)."""
-        table = pa.Table.from_pandas(batch.to_frame(), preserve_index=False)
-        buf = io.BytesIO()
-        pq.write_table(table, buf)
+        data = self.dataset_bytes(batch)
         with self.session() as s:
             row = DatasetRow(
                 env_id=env_id, role=role, n_trajectories=batch.n_trajectories, n_transitions=batch.n_transitions,
@@ -286,12 +297,36 @@ class Store:
             short = env_id.split("/")[-1]
             row.path = f"datasets/{row.id:06d}-{short}-n{batch.n_trajectories}-seed{seed}-{role}.parquet"
             try:
-                row.sha256 = atomic_write_bytes(self.artifact_path(row.path), buf.getvalue())
+                row.sha256 = atomic_write_bytes(self.artifact_path(row.path), data)
                 s.flush()
             except BaseException:
                 self.artifact_path(row.path).unlink(missing_ok=True)
                 raise
         return row
+
+    def artifact_ok(self, row: DatasetRow | ModelRow) -> bool:
+        """Whether the row's file exists and matches its sha256."""
+        path = self.artifact_path(row.path)
+        return bool(row.path) and path.is_file() and sha256_of(path) == row.sha256
+
+    def restore_artifact(self, row: DatasetRow | ModelRow, data: bytes) -> None:
+        """Rewrite a missing or corrupt artifact file with regenerated bytes (and their sha256)."""
+        sha = atomic_write_bytes(self.artifact_path(row.path), data)
+        with self.session() as s:
+            s.execute(sa.update(type(row)).where(type(row).id == row.id).values(sha256=sha))
+        row.sha256 = sha
+
+    @staticmethod
+    def dataset_bytes(batch: TrajectoryBatch) -> bytes:
+        buf = io.BytesIO()
+        pq.write_table(pa.Table.from_pandas(batch.to_frame(), preserve_index=False), buf)
+        return buf.getvalue()
+
+    @staticmethod
+    def model_bytes(state: dict[str, Any]) -> bytes:
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        return buf.getvalue()
 
     def get_dataset(self, dataset_id: int) -> DatasetRow:
         with self.session() as s:
@@ -309,11 +344,12 @@ class Store:
         with self.session() as s:
             return list(s.scalars(q))
 
-    def validation_for(self, train_id: int) -> DatasetRow | None:
+    def validation_for(self, train_id: int, n: int | None = None) -> DatasetRow | None:
+        q = sa.select(DatasetRow).where(DatasetRow.train_id == train_id, DatasetRow.role == "validation")
+        if n is not None:
+            q = q.where(DatasetRow.n_trajectories == n)
         with self.session() as s:
-            return s.scalars(
-                sa.select(DatasetRow).where(DatasetRow.train_id == train_id, DatasetRow.role == "validation")
-            ).first()
+            return s.scalars(q.order_by(DatasetRow.id)).first()
 
     def load_dataset(self, row: DatasetRow | int) -> TrajectoryBatch:
         """The dataset's batch, after checking its file's sha256."""
@@ -323,16 +359,16 @@ class Store:
         try:
             df = pq.read_table(pa.BufferReader(data)).to_pandas()
         except (pa.ArrowException, OSError) as e:
-            raise CorruptArtifactError(f"dataset {row.id} file {self.artifact_path(row.path)} is not readable Parquet ({e})") from None
-        return TrajectoryBatch.from_frame(df, source=f"dataset {row.id}")
+            raise CorruptArtifactError(f"dataset {row.id} file {self.artifact_path(row.path)} is not readable Parquet ({e}): "
+                                       "delete it and rerun the stage that made it") from None
+        return TrajectoryBatch.from_frame(df, source=f"dataset {row.id} file {self.artifact_path(row.path)}")
 
     # -- models ---------------------------------------------------------------
     def add_model(
         self, *, dataset: DatasetRow, kind: str, weighting: str, q: float, state: dict[str, Any],
         fit_loss: float, fit_iterations: int, config: dict[str, Any] | None = None,
     ) -> ModelRow:
-        buf = io.BytesIO()
-        torch.save(state, buf)
+        data = self.model_bytes(state)
         with self.session() as s:
             row = ModelRow(
                 dataset_id=dataset.id, env_id=dataset.env_id, kind=kind, weighting=weighting, q=q,
@@ -342,12 +378,21 @@ class Store:
             s.flush()
             row.path = f"models/{row.id:06d}-{weighting}-dataset{dataset.id}.pt"
             try:
-                row.sha256 = atomic_write_bytes(self.artifact_path(row.path), buf.getvalue())
+                row.sha256 = atomic_write_bytes(self.artifact_path(row.path), data)
                 s.flush()
             except BaseException:
                 self.artifact_path(row.path).unlink(missing_ok=True)
                 raise
         return row
+
+    def delete_model(self, model_id: int) -> None:
+        """Remove a model with its evaluations and file."""
+        row = self.get_model(model_id)
+        with self.session() as s:
+            s.execute(sa.delete(EvaluationRow).where(EvaluationRow.model_id == model_id))
+            s.execute(sa.delete(ModelRow).where(ModelRow.id == model_id))
+        if row.path:
+            self.artifact_path(row.path).unlink(missing_ok=True)
 
     def get_model(self, model_id: int) -> ModelRow:
         with self.session() as s:
@@ -407,11 +452,79 @@ class Store:
                 })
         return pd.DataFrame(rows)
 
+    # -- runs -------------------------------------------------------------------
+    def find_runs(self, config_hash: str, seed: int) -> list[RunRow]:
+        with self.session() as s:
+            return list(s.scalars(sa.select(RunRow).where(RunRow.config_hash == config_hash, RunRow.seed == seed)
+                                  .order_by(RunRow.id)))
+
+    def get_run(self, run_id: int) -> RunRow:
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+        if row is None:
+            raise NotFoundError(f"no run with id {run_id}: `gamps ls runs` lists the ids")
+        return row
+
+    def add_run(self, *, algo: str, env_id: str, dataset_id: int, seed: int, config: dict[str, Any],
+                config_hash: str, experiment: str | None) -> RunRow:
+        with self.session() as s:
+            row = RunRow(algo=algo, env_id=env_id, dataset_id=dataset_id, seed=seed, config=config,
+                         config_hash=config_hash, experiment=experiment, status="running")
+            s.add(row)
+        return row
+
+    def delete_run(self, run_id: int) -> None:
+        with self.session() as s:
+            s.execute(sa.delete(IterationRow).where(IterationRow.run_id == run_id))
+            s.execute(sa.delete(RunRow).where(RunRow.id == run_id))
+
+    def record_iteration(self, run_id: int, *, k: int, ret: float, grad_norm: float | None, ess: float | None,
+                         fit_loss: float | None, times: dict[str, float], iterations_done: int, checkpoint: bytes) -> None:
+        """The iteration's row and the run's checkpoint, in one transaction."""
+        with self.session() as s:
+            s.merge(IterationRow(run_id=run_id, k=k, ret=ret, grad_norm=grad_norm, ess=ess, fit_loss=fit_loss, times=times))
+            s.execute(sa.update(RunRow).where(RunRow.id == run_id)
+                      .values(iterations_done=iterations_done, checkpoint=checkpoint, status="running"))
+
+    def set_run_status(self, run_id: int, status: str, reason: str | None = None) -> None:
+        values: dict[str, Any] = {"status": status, "reason": reason}
+        if status in ("finished", "failed"):
+            values["finished_at"] = utcnow()
+        with self.session() as s:
+            s.execute(sa.update(RunRow).where(RunRow.id == run_id).values(**values))
+
+    def runs(self, experiment: str | None = None, status: str | None = None) -> list[RunRow]:
+        q = sa.select(RunRow).order_by(RunRow.id)
+        if experiment:
+            q = q.where(RunRow.experiment == experiment)
+        if status:
+            q = q.where(RunRow.status == status)
+        with self.session() as s:
+            return list(s.scalars(q))
+
+    def iterations_frame(self, run_ids: list[int] | None = None) -> pd.DataFrame:
+        """One row per recorded iteration, with its run's algo, env, size, seed, status."""
+        q = sa.select(IterationRow, RunRow).join(RunRow, IterationRow.run_id == RunRow.id).order_by(IterationRow.run_id, IterationRow.k)
+        if run_ids is not None:
+            q = q.where(IterationRow.run_id.in_(run_ids))
+        rows = []
+        with self.session() as s:
+            for it, run in s.execute(q):
+                rows.append({"run_id": run.id, "algo": run.algo, "env_id": run.env_id, "experiment": run.experiment,
+                             "n_trajectories": run.config.get("n_trajectories"), "seed": run.seed, "status": run.status,
+                             "k": it.k, "return": it.ret, "grad_norm": it.grad_norm, "ess": it.ess, "fit_loss": it.fit_loss,
+                             **{f"time_{k}": v for k, v in (it.times or {}).items()}})
+        return pd.DataFrame(rows)
+
 
 def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur = dbapi_conn.cursor()
     cur.execute("PRAGMA foreign_keys=ON")
     cur.execute("PRAGMA busy_timeout=30000")
+    # WAL: readers never block the writer and a commit needs no fsync of the main file;
+    # a crash of the process never loses a committed transaction.
+    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute("PRAGMA synchronous=NORMAL")
     cur.close()
 
 

@@ -101,3 +101,21 @@ def test_state_dict_round_trip(data):
     m2 = GridworldEffectModel()
     m2.load_state_dict(m.state_dict())
     assert torch.equal(m.W, m2.W)
+
+
+def test_fit_reaches_stationarity_at_a_moved_policy(data):
+    """The hard case for EM alone: weights of a policy far from pi_b spread mass over
+    ambiguous lower-area transitions."""
+    pb, batch = data
+    g = torch.Generator().manual_seed(0)
+    logits = pb.logits.clone()
+    logits[10:] = logits[10:] / 10 + torch.randn(15, 4, generator=g, dtype=torch.float64)
+    policy = pb.with_params(logits.reshape(-1))
+    w = transition_weights("gamps", policy, batch, D.gamma, 2.0)
+    model = GridworldEffectModel()
+    fit = model.fit(batch, w)
+    assert fit.converged
+    W = model.W.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(weighted_ll(W, batch, w), W)
+    assert grad.abs().max().item() < 1e-7
+    assert weighted_ll(model.W, batch, w).item() >= weighted_ll(adam_reference(batch, w), batch, w).item() - 1e-9

@@ -79,7 +79,7 @@ def emit_rows(rows: list[dict[str, Any]], fmt: Format, title: str | None = None,
     """Print rows as a rich table (text), JSON or CSV on stdout."""
     cols = list(columns) if columns else _columns(rows)
     if fmt is Format.json:
-        sys.stdout.write(json.dumps(rows, indent=2, default=_json_default) + "\n")
+        sys.stdout.write(to_strict_json(rows) + "\n")
     elif fmt is Format.csv:
         import csv
 
@@ -111,6 +111,29 @@ def _cell(v: Any) -> str:
     if isinstance(v, float):
         return "nan" if math.isnan(v) else f"{v:.6g}"
     return str(v)
+
+
+def to_strict_json(obj: Any) -> str:
+    """Strict JSON: NaN becomes null and an infinity the string "inf" / "-inf" (strict
+    parsers reject the NaN/Infinity tokens)."""
+    return json.dumps(_finite(obj), indent=2, default=_json_default, allow_nan=False)
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if hasattr(v, "item") and not isinstance(v, (str, bytes)):
+        try:
+            v = v.item()
+        except (ValueError, TypeError):
+            return v
+    if isinstance(v, float) and math.isnan(v):
+        return None
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return v
 
 
 def _json_default(v: Any):

@@ -16,8 +16,8 @@ from gamps_cli.weighting import WEIGHTINGS, check_weighting, parse_q
 def fit_model(
     ctx: typer.Context,
     dataset_ids: Annotated[Optional[list[int]], typer.Argument(help="Training dataset ids (default: every training dataset without such a model).")] = None,
-    weighting: Annotated[str, typer.Option("--weighting", "-w", help=f"Model weighting: {' | '.join(WEIGHTINGS)}.")] = "gamps",
-    q: Annotated[str, typer.Option("--q", help="Order of the score norm in the GAMPS weights (number >= 1 or 'inf').")] = "2",
+    weighting: Annotated[Optional[str], typer.Option("--weighting", "-w", help=f"Model weighting: {' | '.join(WEIGHTINGS)} [default: gamps; with --experiment, each of its weightings].")] = None,
+    q: Annotated[Optional[str], typer.Option("--q", help="Order of the score norm in the GAMPS weights (number >= 1 or 'inf') [default: 2, or the experiment's].")] = None,
     env: Annotated[Optional[str], typer.Option("--env", help="Only datasets of this env (checked against explicit ids).")] = None,
     experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Fit every dataset of this experiment (its env, n, policy seed and runs).")] = None,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
@@ -32,16 +32,17 @@ def fit_model(
     Example: gamps fit-model --weighting ml
     """
     g = globals_of(ctx)
-    check_weighting(weighting)
-    qv = parse_q(q)
+    exp = get_experiment(experiment, g.experiments) if experiment else None
+    weightings = [weighting] if weighting else (list(exp.weightings) if exp else ["gamps"])
+    for w in weightings:
+        check_weighting(w)
+    qv = parse_q(q if q is not None else (exp.q if exp else 2.0))
     store = g.store()
-    if experiment:
-        exp = get_experiment(experiment, g.experiments)
-        rows = experiment_datasets(store, exp)
-    else:
-        rows = pipeline.select_datasets(store, dataset_ids, env)
-    with progress(f"fit {weighting}", len(rows)) as bar:
-        made = pipeline.fit_models(store, rows, weighting=weighting, q=qv, advance=lambda _: bar.advance(bar.task_ids[0]))
+    rows = experiment_datasets(store, exp) if exp else pipeline.select_datasets(store, dataset_ids, env)
+    made = []
+    for w in weightings:
+        with progress(f"fit {w}", len(rows)) as bar:
+            made += pipeline.fit_models(store, rows, weighting=w, q=qv, advance=lambda _: bar.advance(bar.task_ids[0]))
     emit_rows([m.as_dict() for m in made], fmt, title="models")
 
 

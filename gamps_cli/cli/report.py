@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from gamps_cli.cli.common import globals_of, handle_errors, out
+from gamps_cli.cli.common import globals_of, handle_errors, out, to_strict_json
 from gamps_cli.config import get_experiment
 from gamps_cli.domains import get_domain
 from gamps_cli.errors import NotFoundError
@@ -61,7 +61,7 @@ def table1(
     if fmt is TableFormat.csv:
         long.to_csv(sys.stdout, index=False)
     elif fmt is TableFormat.json:
-        sys.stdout.write(json.dumps(long.to_dict(orient="records"), indent=2) + "\n")
+        sys.stdout.write(to_strict_json(long.to_dict(orient="records")) + "\n")
     else:
         wide = table1_wide(long)
         if fmt is TableFormat.markdown:

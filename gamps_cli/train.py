@@ -1,0 +1,245 @@
+"""The loop of Algorithm 1 and its model-free baselines, one run = one (config, seed).
+
+Per iteration k (SPEC §1): weights -> model fit -> Q -> gradient (GAMPS/ML), or the
+REINFORCE / G(PO)MDP estimate; then one Adam ascent step. The loop state (theta, Adam
+moments, model parameters) is a plain dict after every iteration, so a run can be
+checkpointed and resumed to the same result. Randomness (Monte Carlo Q, evaluation)
+comes from generators seeded by (run seed, k), never from a running stream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import torch
+
+from gamps_cli.data import TrajectoryBatch
+from gamps_cli.domains import Domain, get_domain
+from gamps_cli.errors import InvalidValueError
+from gamps_cli.gradients import BASELINES, gpomdp, mvg_coefficients, reinforce
+from gamps_cli.weighting import ess, importance_weights, log_ratios, parse_q, trajectory_importance, transition_weights
+
+ALGOS = ("gamps", "ml", "reinforce", "gpomdp")
+
+
+def check_algo(algo: str) -> str:
+    if algo not in ALGOS:
+        raise InvalidValueError(f"unknown algorithm {algo!r}: use one of {', '.join(ALGOS)}")
+    return algo
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Everything that determines a run apart from its seed."""
+
+    algo: str
+    """gamps | ml | reinforce | gpomdp."""
+    env: str
+    """Gymnasium id of the env."""
+    n_trajectories: int
+    """Size of the batch dataset."""
+    iterations: int
+    """K, the number of policy updates."""
+    policy_seed: int = 0
+    """Seed of the behaviour policy (= theta_0)."""
+    q: float = 2.0
+    """Order of the score norm in the GAMPS weights."""
+    policy_lr: float = 0.2
+    """Adam learning rate of the policy."""
+    policy_betas: tuple[float, float] = (0.9, 0.999)
+    """Adam betas of the policy."""
+    baseline: str = "optimal"
+    """Baseline of the model-free estimators: optimal | none."""
+    min_ess_ratio: float | None = None
+    """Stop when ESS / N of the trajectory weights falls below this (None: never)."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Domain settings (model learning rate, rollouts, evaluation episodes)."""
+
+    def __post_init__(self) -> None:
+        check_algo(self.algo)
+        if self.iterations <= 0:
+            raise InvalidValueError(f"--iterations must be a positive integer, got {self.iterations}")
+        if self.n_trajectories <= 0:
+            raise InvalidValueError(f"--n-trajectories must be a positive integer, got {self.n_trajectories}")
+        if self.baseline not in BASELINES:
+            raise InvalidValueError(f"unknown baseline {self.baseline!r}: use one of {', '.join(BASELINES)}")
+        if self.min_ess_ratio is not None and not (0 < self.min_ess_ratio <= 1):
+            raise InvalidValueError(f"--min-ess-ratio must be in (0, 1], got {self.min_ess_ratio}")
+        if self.policy_lr <= 0:
+            raise InvalidValueError(f"--policy-lr must be positive, got {self.policy_lr}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["policy_betas"] = list(self.policy_betas)
+        return d
+
+    def hash(self) -> str:
+        """Identity of the config: runs with equal hash and seed are the same run."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def make_config(algo: str, env: str, n_trajectories: int, iterations: int, **overrides: Any) -> TrainConfig:
+    """A config with the domain's SPEC defaults (learning rates, betas) unless overridden."""
+    domain = get_domain(env)
+    base = {"policy_lr": domain.policy_lr, "policy_betas": tuple(domain.policy_betas)}
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    if "q" in base:
+        base["q"] = parse_q(base["q"])
+    return TrainConfig(algo=check_algo(algo), env=domain.env_id, n_trajectories=n_trajectories,
+                       iterations=iterations, **base)
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """What one iteration reports (``k = K`` is the final policy: return only)."""
+
+    k: int
+    ret: float
+    grad_norm: float | None = None
+    ess: float | None = None
+    fit_loss: float | None = None
+    times: dict[str, float] = field(default_factory=dict)
+
+
+class Diverged(Exception):
+    """A non-finite quantity in the loop; the run is recorded as failed with this reason."""
+
+
+def iteration_generator(seed: int, k: int, stream: int) -> torch.Generator:
+    """The generator of (run seed, iteration, stream): independent of how the run was split."""
+    return torch.Generator().manual_seed(int.from_bytes(hashlib.sha256(f"{seed}/{k}/{stream}".encode()).digest()[:8], "little"))
+
+
+class Loop:
+    """One run's iterations over a fixed batch."""
+
+    def __init__(self, cfg: TrainConfig, batch: TrajectoryBatch, seed: int, state: dict[str, Any] | None = None) -> None:
+        self.cfg, self.batch, self.seed = cfg, batch, seed
+        self.domain: Domain = get_domain(cfg.env)
+        self.policy0 = self.domain.behaviour_policy(cfg.policy_seed)
+        self.theta = self.policy0.theta.clone().requires_grad_(True)
+        self.opt = torch.optim.Adam([self.theta], lr=cfg.policy_lr, betas=tuple(cfg.policy_betas))
+        self.model = self.domain.make_model() if cfg.algo in ("gamps", "ml") else None
+        self.k = 0
+        if state is not None:
+            self.load_state(state)
+
+    # -- state ------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        return {"k": self.k, "theta": self.theta.detach().clone(), "adam": self.opt.state_dict(),
+                "model": self.model.state_dict() if self.model is not None else None}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.k = int(state["k"])
+        with torch.no_grad():
+            self.theta.copy_(state["theta"])
+        self.opt.load_state_dict(state["adam"])
+        if self.model is not None and state.get("model") is not None:
+            self.model.load_state_dict(state["model"])
+
+    @property
+    def policy(self):
+        return self.policy0.with_params(self.theta.detach())
+
+    # -- one iteration ------------------------------------------------------------
+    def evaluate(self, k: int) -> float:
+        return self.domain.evaluate_return(self.policy, iteration_generator(self.seed, k, 1))
+
+    def gradient(self) -> tuple[torch.Tensor, float, float | None, dict[str, float]]:
+        """(gradient, ESS, fit loss, phase times) at the current theta."""
+        cfg, batch, policy, times = self.cfg, self.batch, self.policy, {}
+        t = time.perf_counter()
+        rho_N = trajectory_importance(policy, batch)
+        fit_loss = None
+        if cfg.algo in ("gamps", "ml"):
+            w = transition_weights(cfg.algo, policy, batch, self.domain.gamma, cfg.q)
+            times["weights"] = _lap(t)
+            t = time.perf_counter()
+            fit_loss = self.model.fit(batch, w).loss
+            times["fit"] = _lap(t)
+            t = time.perf_counter()
+            q_NT = self.domain.q_values(policy, self.model, batch, iteration_generator(self.seed, self.k, 0))
+            times["q"] = _lap(t)
+            t = time.perf_counter()
+            coeff = mvg_coefficients(importance_weights(policy, batch), q_NT, batch.mask_NT, self.domain.gamma)
+            g = policy.weighted_score_sum(batch.obs_NT, batch.act_NT, coeff)
+        else:
+            score = policy.score(batch.obs_NT, batch.act_NT)
+            lr = log_ratios(policy, batch)
+            est = reinforce if cfg.algo == "reinforce" else gpomdp
+            g = est(score, lr, batch.rew_NT, batch.mask_NT, self.domain.gamma, baseline=cfg.baseline)
+        times["gradient"] = _lap(t)
+        return g, float(ess(rho_N)), fit_loss, times
+
+    def step(self) -> tuple[IterationRecord, bool]:
+        """Iteration ``k``: the record of theta_k and whether the ESS condition stopped the run."""
+        k = self.k
+        t0 = time.perf_counter()
+        ret = self.evaluate(k)
+        t_eval = _lap(t0)
+        g, ess_val, fit_loss, times = self.gradient()
+        times["evaluate"] = t_eval
+        gnorm = float(torch.linalg.vector_norm(g))
+        if not math.isfinite(gnorm) or not math.isfinite(ret):
+            raise Diverged(f"non-finite {'gradient' if not math.isfinite(gnorm) else 'return'} at iteration {k}")
+        stop = self.cfg.min_ess_ratio is not None and ess_val / self.batch.n_trajectories < self.cfg.min_ess_ratio
+        if not stop:
+            t = time.perf_counter()
+            self.opt.zero_grad()
+            self.theta.grad = -g.to(self.theta.dtype)  # ascent
+            self.opt.step()
+            times["step"] = _lap(t)
+            if not bool(torch.isfinite(self.theta).all()):
+                raise Diverged(f"non-finite policy parameters after iteration {k}")
+            self.k = k + 1
+        times["total"] = _lap(t0)
+        return IterationRecord(k=k, ret=ret, grad_norm=gnorm, ess=ess_val, fit_loss=fit_loss, times=times), stop
+
+    def final(self) -> IterationRecord:
+        t0 = time.perf_counter()
+        ret = self.evaluate(self.k)
+        if not math.isfinite(ret):
+            raise Diverged(f"non-finite return of the final policy (iteration {self.k})")
+        return IterationRecord(k=self.k, ret=ret, times={"evaluate": _lap(t0)})
+
+
+def _lap(t: float) -> float:
+    return time.perf_counter() - t
+
+
+def save_state(state: dict[str, Any]) -> bytes:
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return buf.getvalue()
+
+
+def load_state(data: bytes) -> dict[str, Any]:
+    return torch.load(io.BytesIO(data), weights_only=True)
+
+
+Emit = Callable[[IterationRecord, bytes], None]
+
+
+def run_loop(cfg: TrainConfig, batch: TrajectoryBatch, seed: int, emit: Emit, state: bytes | None = None) -> str:
+    """Iterate until K (or the ESS stop); ``emit(record, checkpoint)`` after every iteration.
+
+    Returns the reason the run ended ('' when it did all K iterations). Raises
+    :class:`Diverged` on NaN/inf.
+    """
+    with torch.random.fork_rng(devices=[]):
+        loop = Loop(cfg, batch, seed, load_state(state) if state else None)
+        while loop.k < cfg.iterations:
+            rec, stop = loop.step()
+            if stop:
+                emit(rec, save_state(loop.state()))
+                return f"ESS/N fell below {cfg.min_ess_ratio} at iteration {rec.k} (ESS = {rec.ess:.2f})"
+            emit(rec, save_state(loop.state()))
+        emit(loop.final(), save_state(loop.state()))
+    return ""
