@@ -303,13 +303,31 @@ def gpomdp(
     rew = _masked(rew_NT, mask, "rew_NT")
     rho = per_decision_weights(logratio_NT, mask)  # [N, T], 0 on padding
     Gcum = torch.cumsum(score, dim=1)  # [N, T, P]
-    if baseline == "optimal":
-        b = gpomdp_optimal_baseline(Gcum, rew, rho, mask)  # [T, P]
-    else:
-        b = torch.zeros(T, score.shape[2], dtype=DTYPE, device=score.device)
     coef = rho * discounts(T, gamma, device=mask.device).unsqueeze(0)  # [N, T], 0 on padding
-    adv = rew.unsqueeze(-1) - b.unsqueeze(0)  # [N, T, P]
-    return torch.einsum("nt,ntp->p", coef, adv * Gcum) / max(N, 1)
+    # g = sum_{n,t} coef r G - sum_t b_t * (sum_n coef G): reductions over n as batched
+    # products, so the [N, T, P] tensor is traversed a few times only.
+    g = torch.einsum("nt,ntp->p", coef * rew, Gcum)
+    if baseline == "optimal":
+        b = _gpomdp_baseline_fast(Gcum, rew, rho)  # [T, P]
+        g = g - (b * torch.einsum("nt,ntp->tp", coef, Gcum)).sum(0)
+    return g / max(N, 1)
+
+
+def _gpomdp_baseline_fast(Gcum: torch.Tensor, rew: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+    """:func:`gpomdp_optimal_baseline` on already-masked inputs (zeros on padding).
+
+    ``b_tj = sum_i rho_it^2 G_itj^2 r_it / sum_i rho_it^2 G_itj^2``; rho is rescaled per t
+    by its largest magnitude (the ratio is invariant to it), so its square neither
+    overflows nor underflows; G, a sum of at most T bounded scores, needs no rescaling.
+    """
+    zero = torch.zeros((), dtype=DTYPE)
+    rs = rho.abs().amax(dim=0, keepdim=True)
+    rho = rho / torch.where(rs > 0, rs, torch.ones_like(rs))
+    G2 = Gcum * Gcum
+    r2 = rho * rho
+    num = torch.einsum("nt,ntp->tp", r2 * rew, G2)
+    den = torch.einsum("nt,ntp->tp", r2, G2)
+    return torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), zero)
 
 
 # --------------------------------------------------------------------------- metrics

@@ -108,6 +108,19 @@ class IterationRecord:
     times: dict[str, float] = field(default_factory=dict)
 
 
+def absorbing_mask(batch: TrajectoryBatch) -> torch.Tensor:
+    """Real steps plus the steps after a termination, ``[N, T]``.
+
+    A terminated trajectory sits in an absorbing state with reward 0 (and no score) until
+    the horizon; G(PO)MDP's per-step baseline ``b_t`` must average over those trajectories
+    too. Over the running ones only, constant rewards (the gridworld's -1 per step) would
+    give ``r_t - b_t = 0`` and a zero gradient.
+    """
+    term = batch.terminated_NT & batch.mask_NT
+    after = (term.long().cumsum(1) - term.long()) > 0
+    return batch.mask_NT | after
+
+
 class Diverged(Exception):
     """A non-finite quantity in the loop; the run is recorded as failed with this reason."""
 
@@ -171,10 +184,14 @@ class Loop:
             coeff = mvg_coefficients(importance_weights(policy, batch), q_NT, batch.mask_NT, self.domain.gamma)
             g = policy.weighted_score_sum(batch.obs_NT, batch.act_NT, coeff)
         else:
-            score = policy.score(batch.obs_NT, batch.act_NT)
+            m = batch.mask_NT
+            score = policy.score(batch.obs_NT, batch.act_NT) * m[..., None]
             lr = log_ratios(policy, batch)
-            est = reinforce if cfg.algo == "reinforce" else gpomdp
-            g = est(score, lr, batch.rew_NT, batch.mask_NT, self.domain.gamma, baseline=cfg.baseline)
+            rew = torch.where(m, batch.rew_NT, torch.zeros_like(batch.rew_NT))
+            if cfg.algo == "reinforce":
+                g = reinforce(score, lr, rew, m, self.domain.gamma, baseline=cfg.baseline)
+            else:
+                g = gpomdp(score, lr, rew, absorbing_mask(batch), self.domain.gamma, baseline=cfg.baseline)
         times["gradient"] = _lap(t)
         return g, float(ess(rho_N)), fit_loss, times
 
