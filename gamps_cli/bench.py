@@ -25,7 +25,7 @@ from gamps_cli.domains import get_domain
 from gamps_cli.report.tables import table1_frame
 from gamps_cli.store import Store, code_version, package_versions
 
-TARGETS = {"table1_total_s": 15.0}
+TARGETS = {"table1_total_s": 15.0, "gamps_iteration_gridworld_n1000_ms": 20.0, "figure2_grid_s": 300.0}
 
 
 def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
@@ -56,6 +56,51 @@ def bench_table1() -> dict[str, Any]:
             "stages_s": stages, "total_s": total, "cosine_oracle": cos}
 
 
+def bench_gamps_iteration(n: int = 1000, iterations: int = 30) -> dict[str, Any]:
+    """Wall time of one GAMPS iteration on the gridworld (one torch thread, as in runs)."""
+    import statistics
+
+    from gamps_cli.domains import data_rng
+    from gamps_cli.train import Loop, make_config
+
+    domain = get_domain("gridworld")
+    batch = domain.collect(domain.behaviour_policy(0), n, data_rng(0, "train"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        loop = Loop(make_config("gamps", "gridworld", n, iterations), batch, 0)
+        loop.step()  # warm-up (imports, allocator)
+        times, phases = [], {}
+        for _ in range(iterations - 1):
+            rec, _ = loop.step()
+            times.append(rec.times["total"])
+            for k, v in rec.times.items():
+                phases.setdefault(k, []).append(v)
+    finally:
+        torch.set_num_threads(threads)
+    return {"n_trajectories": n, "median_ms": 1e3 * statistics.median(times), "max_ms": 1e3 * max(times),
+            "phases_median_ms": {k: 1e3 * statistics.median(v) for k, v in phases.items()}}
+
+
+def bench_figure2(workers: int = 2) -> dict[str, Any]:
+    """The whole figure2 grid (4 algorithms x 4 sizes x 20 seeds x 30 iterations) on a fresh store."""
+    from gamps_cli.cli.train import experiment_specs
+    from gamps_cli.runner import execute, plan
+
+    exp = get_experiment("figure2")
+    specs = experiment_specs(exp)
+    with tempfile.TemporaryDirectory() as home:
+        store = Store.open(f"sqlite:///{home}/gamps.db", home)
+        t0 = time.perf_counter()
+        jobs, _ = plan(store, specs)
+        t_plan = time.perf_counter() - t0
+        execute(store, jobs, workers=workers)
+        total = time.perf_counter() - t0
+        per_algo = store.iterations_frame().groupby(["algo", "n_trajectories"])["time_total"].sum().to_dict()
+    return {"runs": len(specs), "workers": workers, "total_s": total, "plan_and_collect_s": t_plan,
+            "compute_s_by_algo_and_n": {f"{a}/N={n}": v for (a, n), v in per_algo.items()}}
+
+
 def bench_table1_cli() -> dict[str, Any]:
     """The same protocol through the `gamps` command line (process start-up included)."""
     exe = [sys.executable, "-m", "gamps_cli"]
@@ -83,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="gamps-results/bench.json", help="where to save the JSON figures")
     ap.add_argument("--skip-cli", action="store_true", help="skip the command-line timing")
+    ap.add_argument("--quick", action="store_true", help="skip the long grids (figure2)")
     args = ap.parse_args(argv)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     results: dict[str, Any] = {
@@ -92,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     results["table1"] = bench_table1()
     if not args.skip_cli:
         results["table1_cli"] = bench_table1_cli()
+    results["gamps_iteration"] = bench_gamps_iteration()
+    if not args.quick:
+        results["figure2"] = bench_figure2()
     t1 = results["table1"]
     print(f"Table 1 protocol ({t1['runs']} runs x {t1['n_trajectories']}+{t1['n_validation']} trajectories, in process): "
           f"{t1['total_s']:.2f} s (target < {TARGETS['table1_total_s']:.0f} s)")
@@ -102,11 +151,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Table 1 through the CLI (5 commands, process start-up included): {c['total_s']:.2f} s")
         for k, v in c["commands_s"].items():
             print(f"  {k:<20} {v:7.3f} s")
+    it = results["gamps_iteration"]
+    print(f"One GAMPS iteration, gridworld N = {it['n_trajectories']}: median {it['median_ms']:.1f} ms "
+          f"(target < {TARGETS['gamps_iteration_gridworld_n1000_ms']:.0f} ms); phases "
+          + ", ".join(f"{k} {v:.1f}" for k, v in it["phases_median_ms"].items() if k != "total"))
+    ok = t1["total_s"] < TARGETS["table1_total_s"] and it["median_ms"] < TARGETS["gamps_iteration_gridworld_n1000_ms"]
+    if "figure2" in results:
+        f2 = results["figure2"]
+        print(f"figure2 grid ({f2['runs']} runs x 30 iterations, {f2['workers']} workers): {f2['total_s']:.1f} s "
+              f"(target < {TARGETS['figure2_grid_s']:.0f} s)")
+        ok = ok and f2["total_s"] < TARGETS["figure2_grid_s"]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
     print(f"saved {out}")
-    ok = t1["total_s"] < TARGETS["table1_total_s"]
+    if not ok:
+        print("a target was missed")
     return 0 if ok else 1
 
 

@@ -6,6 +6,7 @@ normalised weights ``w``; ML is the special case ``w = 1 / #transitions``.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any
@@ -169,3 +170,123 @@ def _solve_simplex_row(w: np.ndarray, C: np.ndarray, p0: np.ndarray, tol: float)
     # Stationarity in the softmax logits: d f / d W_m = p_m (grad_m - 1) (grad . p = 1).
     grad = C.T @ (w / np.maximum(C @ p, 1e-300))
     return p, float(np.abs(p * (grad - 1.0)).max()), int(res.nit)
+
+
+class RectifiedLinearGaussianModel(TransitionModel):
+    """Minigolf's model class (SPEC §3): ``x' = x - max(0, eps)``,
+    ``eps ~ N(mu(x, a), sigma(x, a))`` with ``mu`` and ``log sigma`` affine in ``(x, a)``.
+
+    Fitted by the weighted Gaussian log-likelihood of the travelled distance ``x - x'``
+    with Adam (SPEC: lr 0.02), full batch, warm-started from the previous fit (the first
+    fit starts from weighted least squares); it stops when ``patience`` steps bring no
+    improvement above ``tol`` or after ``max_steps``.
+    """
+
+    kind = "rectified-linear-gaussian"
+
+    def __init__(self, *, lr: float = 0.02, max_steps: int = 2000, patience: int = 20, tol: float = 1e-9) -> None:
+        self.V_mu = torch.zeros(3, dtype=DTYPE)
+        self.V_logsig = torch.zeros(3, dtype=DTYPE)
+        self.lr, self.max_steps, self.patience, self.tol = lr, max_steps, patience, tol
+        self.fitted = False
+        self._adam: dict[str, Any] | None = None
+
+    @staticmethod
+    def inputs(obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """``[x, a, 1]``, ``[..., 3]``."""
+        x, a = obs.to(DTYPE)[..., :1], act.to(DTYPE)[..., :1]
+        return torch.cat([x, a, torch.ones_like(x)], dim=-1)
+
+    def params(self, obs: torch.Tensor, act: torch.Tensor, V_mu=None, V_logsig=None) -> tuple[torch.Tensor, torch.Tensor]:
+        z = self.inputs(obs, act)
+        V_mu = self.V_mu if V_mu is None else V_mu
+        V_logsig = self.V_logsig if V_logsig is None else V_logsig
+        return (z * V_mu).sum(-1), (z * V_logsig).sum(-1)
+
+    @staticmethod
+    def _log_density(d, mu, logsig):
+        sig = torch.exp(logsig)
+        dens = -0.5 * ((d - mu) / sig) ** 2 - logsig - 0.5 * math.log(2 * math.pi)
+        # an exact zero travel is the rectified mass P(eps <= 0)
+        mass = torch.special.log_ndtr(-mu / sig)
+        return torch.where(d > 0, dens, mass)
+
+    def log_prob(self, obs, act, next_obs) -> torch.Tensor:
+        d = (obs.to(DTYPE) - next_obs.to(DTYPE))[..., 0]
+        mu, ls = self.params(obs, act)
+        return self._log_density(d, mu, ls)
+
+    @staticmethod
+    def noise(generator: torch.Generator, shape) -> torch.Tensor:
+        """Standard normal draws for :meth:`sample_next`."""
+        return torch.randn(shape, generator=generator, dtype=DTYPE)
+
+    def sample_next(self, obs: torch.Tensor, act: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """``x - max(0, mu + sigma * noise)`` for standard-normal ``noise`` (``[...]``)."""
+        mu, ls = self.params(obs, act)
+        return obs.to(DTYPE)[..., 0] - torch.clamp(mu + torch.exp(ls) * noise, min=0.0)
+
+    def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
+        m = batch.mask_NT
+        obs, act = batch.obs_NT[m], batch.act_NT[m]
+        d = (obs - batch.next_obs_NT[m]).to(DTYPE)[..., 0]
+        w = weights_NT[m].to(DTYPE)
+        if not self.fitted:
+            z = self.inputs(obs, act)
+            sw = w.sqrt()[:, None]
+            sol = torch.linalg.lstsq(z * sw, (d * sw[:, 0])[:, None]).solution[:, 0]
+            resid = d - z @ sol
+            var = float((w * resid**2).sum() / w.sum().clamp_min(1e-300))
+            self.V_mu = sol
+            self.V_logsig = torch.tensor([0.0, 0.0, 0.5 * math.log(max(var, 1e-8))], dtype=DTYPE)
+        V_mu = self.V_mu.clone().requires_grad_(True)
+        V_ls = self.V_logsig.clone().requires_grad_(True)
+        opt = torch.optim.Adam([V_mu, V_ls], lr=self.lr)
+
+        def loss_fn():
+            mu, ls = self.params(obs, act, V_mu, V_ls)
+            return -(w * self._log_density(d, mu, ls)).sum()
+
+        best, best_params, since, steps = math.inf, (V_mu.detach().clone(), V_ls.detach().clone()), 0, 0
+        for steps in range(1, self.max_steps + 1):
+            opt.zero_grad()
+            loss = loss_fn()
+            lv = float(loss)
+            if lv < best - self.tol:
+                best, best_params, since = lv, (V_mu.detach().clone(), V_ls.detach().clone()), 0
+            else:
+                since += 1
+                if since >= self.patience:
+                    break
+            loss.backward()
+            opt.step()
+        self.V_mu, self.V_logsig = best_params
+        self.fitted = True
+        return FitResult(loss=best, iterations=steps, converged=since >= self.patience)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "V_mu": self.V_mu.tolist(), "V_logsig": self.V_logsig.tolist(), "fitted": self.fitted}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.V_mu = torch.tensor(state["V_mu"], dtype=DTYPE)
+        self.V_logsig = torch.tensor(state["V_logsig"], dtype=DTYPE)
+        self.fitted = bool(state.get("fitted", True))
+
+
+class MinigolfTrueDynamics:
+    """The real minigolf physics behind the model interface of :func:`rollout_q` (for
+    oracle Q values and tests): ``noise`` is the truncated putter noise."""
+
+    kind = "minigolf-true"
+
+    @staticmethod
+    def noise(generator: torch.Generator, shape) -> torch.Tensor:
+        from envs import minigolf
+
+        return minigolf.sample_noise(generator, shape)
+
+    @staticmethod
+    def sample_next(obs: torch.Tensor, act: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        from envs import minigolf
+
+        return minigolf.next_state(obs.to(DTYPE)[..., 0], act.to(DTYPE)[..., 0], noise)

@@ -130,3 +130,71 @@ class TabularSoftmaxPolicy(Policy):
         cum = np.cumsum(self.probs().numpy(), axis=-1)[obs]
         u = rng.random(obs.shape)
         return np.minimum((u[..., None] >= cum).sum(-1), self.n_actions - 1)
+
+
+class GaussianPolicy(Policy):
+    """Gaussian with mean ``theta_mu . phi(obs)`` and one learned log standard deviation
+    per action dimension: ``theta = [theta_mu (D_a x F, row-major), log_std (D_a)]``.
+
+    ``features`` maps observations ``[..., D_obs]`` to ``[..., F]``. Actions are
+    ``[..., D_a]``; ``log_prob`` sums over action dimensions.
+    Scores: ``d/d theta_mu[d] = (a_d - mu_d) / sigma_d^2 * phi`` and
+    ``d/d log_std_d = (a_d - mu_d)^2 / sigma_d^2 - 1``.
+    """
+
+    def __init__(self, theta: torch.Tensor, features, n_features: int, action_dim: int = 1) -> None:
+        self.theta = torch.as_tensor(theta, dtype=DTYPE).reshape(-1).clone()
+        self.features, self.n_features, self.action_dim = features, n_features, action_dim
+        if self.theta.numel() != action_dim * (n_features + 1):
+            raise ValueError(f"theta has {self.theta.numel()} entries, expected {action_dim * (n_features + 1)}")
+
+    def with_params(self, theta: torch.Tensor) -> "GaussianPolicy":
+        return GaussianPolicy(theta, self.features, self.n_features, self.action_dim)
+
+    @property
+    def weights(self) -> torch.Tensor:
+        """``[D_a, F]`` mean weights."""
+        return self.theta[: self.action_dim * self.n_features].reshape(self.action_dim, self.n_features)
+
+    @property
+    def log_std(self) -> torch.Tensor:
+        return self.theta[self.action_dim * self.n_features :]
+
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[..., D_a]`` (an elementwise product and sum: independent of the batch)."""
+        phi = self.features(obs)
+        return (phi[..., None, :] * self.weights).sum(-1)
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        mu, ls = self.mean(obs), self.log_std
+        z = (act.to(DTYPE) - mu) * torch.exp(-ls)
+        return (-0.5 * z**2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def score(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        phi = self.features(obs)
+        mu = (phi[..., None, :] * self.weights).sum(-1)
+        inv_var = torch.exp(-2 * self.log_std)
+        diff = act.to(DTYPE) - mu
+        d_mu = (diff * inv_var)[..., :, None] * phi[..., None, :]  # [..., D_a, F]
+        d_ls = diff**2 * inv_var - 1.0  # [..., D_a]
+        return torch.cat([d_mu.flatten(-2), d_ls], dim=-1)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        mu = self.mean(obs)
+        return mu + torch.exp(self.log_std) * torch.randn(mu.shape, generator=generator, dtype=DTYPE)
+
+    def sample_with(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """``mean + std * noise`` for given standard-normal draws (``[..., D_a]``)."""
+        return self.mean(obs) + torch.exp(self.log_std) * noise
+
+
+class RBFFeatures:
+    """Gaussian radial basis functions ``exp(-(x - c)^2 / (2 width^2))`` of a scalar state."""
+
+    def __init__(self, centres, width: float) -> None:
+        self.centres = torch.as_tensor(centres, dtype=DTYPE)
+        self.width = float(width)
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.to(DTYPE)[..., :1]  # [..., 1]
+        return torch.exp(-((x - self.centres) ** 2) / (2 * self.width**2))

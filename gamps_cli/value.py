@@ -61,3 +61,43 @@ def softmax_policy_gradient(
     Q, V = evaluate_policy(P_SAS, R_SA, pi, gamma)
     d = discounted_visitation(P_SAS, pi, mu_S, gamma)
     return d[:, None] * pi * (Q - V[:, None])
+
+
+def draw_rollout_noise(model, policy_action_dim: int, batch: int, rollouts: int, horizon: int,
+                       generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """All random draws of :func:`rollout_q` at once: the model's ``[H, B, M]`` and the
+    policy's standard normals ``[H, B, M, D_a]`` (the last step's go unused)."""
+    return {
+        "model": model.noise(generator, (horizon, batch, rollouts)),
+        "policy": torch.randn((horizon, batch, rollouts, policy_action_dim), generator=generator, dtype=DTYPE),
+    }
+
+
+def rollout_q(policy, model, obs_B: torch.Tensor, act_B: torch.Tensor, *, rollouts: int, horizon: int, gamma: float,
+              reward_fn, generator: torch.Generator | None = None, noise: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    """Monte Carlo ``Q^{pi, model}(s, a)`` for B state-action pairs at once (SPEC §1 step 3).
+
+    From each ``(s, a)``, ``rollouts`` imagined trajectories of ``horizon`` steps: the
+    model draws the next state, the known ``reward_fn(x, x') -> (reward, terminated)``
+    scores it, the policy draws the next action; rewards are discounted and stop at
+    termination. One batched tensor program over ``[B, M]``; the only loop is over the
+    horizon. Returns ``[B]``: the mean discounted return over rollouts.
+    """
+    B = obs_B.shape[0]
+    if noise is None:
+        noise = draw_rollout_noise(model, act_B.shape[-1], B, rollouts, horizon, generator)
+    x = obs_B.to(DTYPE)[:, None, :].expand(B, rollouts, obs_B.shape[-1])
+    a = act_B.to(DTYPE)[:, None, :].expand(B, rollouts, act_B.shape[-1])
+    ret = torch.zeros(B, rollouts, dtype=DTYPE)
+    alive = torch.ones(B, rollouts, dtype=torch.bool)
+    disc = 1.0
+    for h in range(horizon):
+        x_next = model.sample_next(x, a, noise["model"][h])  # [B, M] (scalar state)
+        r, term = reward_fn(x[..., 0], x_next)
+        ret = ret + torch.where(alive, disc * r, torch.zeros_like(r))
+        alive = alive & ~term
+        disc *= gamma
+        x = x_next[..., None]
+        if h + 1 < horizon:
+            a = policy.sample_with(x, noise["policy"][h])
+    return ret.mean(-1)

@@ -11,6 +11,7 @@ from gamps_cli.cli import evaluate as _evaluate
 from gamps_cli.cli import fit as _fit
 from gamps_cli.cli import ls as _ls
 from gamps_cli.cli import report as _report
+from gamps_cli.cli import train as _train
 from gamps_cli.cli.common import Globals
 
 app = typer.Typer(
@@ -35,6 +36,7 @@ def _main(
 app.command("collect")(_collect.collect)
 app.command("fit-model")(_fit.fit_model)
 app.command("evaluate-gradient")(_evaluate.evaluate_gradient)
+app.command("train")(_train.train)
 app.command("ls")(_ls.ls)
 app.add_typer(_report.app, name="report")
 

@@ -61,7 +61,7 @@ def handle_errors(fn: Callable) -> Callable:
             err.print(f"error: {e}", markup=False, highlight=False)
             raise typer.Exit(e.exit_code) from None
         except KeyboardInterrupt:
-            err.print("interrupted", markup=False)
+            err.print("interrupted: what completed is stored; rerun with --resume to continue", markup=False)
             raise typer.Exit(130) from None
 
     return wrapper

@@ -91,3 +91,120 @@ def _markdown(df) -> str:
     for _, r in df.iterrows():
         lines.append("| " + " | ".join(str(v) for v in r.tolist()) + " |")
     return "\n".join(lines)
+
+
+@app.command("curves")
+@handle_errors
+def curves_cmd(
+    ctx: typer.Context,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Experiment whose (config, seed) grid to draw [default: the file's default].")] = None,
+    out_dir: Annotated[str, typer.Option("--out", help="Directory for the PNG and CSV files.")] = "figures",
+    algo: Annotated[Optional[str], typer.Option("--algo", "-a", help="Only this algorithm (as for `gamps train`).")] = None,
+    n_trajectories: Annotated[Optional[int], typer.Option("--n-trajectories", "-n", help="Only this dataset size (as for `gamps train`).")] = None,
+    iterations: Annotated[Optional[int], typer.Option("--iterations", "-k", help="Runs of this many iterations (as for `gamps train`).")] = None,
+    seeds: Annotated[Optional[int], typer.Option("--seeds", help="Seeds 0..K-1 (as for `gamps train`).")] = None,
+    fmt: Annotated[TableFormat, typer.Option("--format", help="Also print the curves: text (a summary), csv or json.")] = TableFormat.text,
+) -> None:
+    """Learning curves (Figure 2 / 3): mean ± std return per iteration, one panel per N.
+
+    Reads: the runs of the experiment's (config, seed) grid in the store (whatever
+    experiment they were run under). Writes: OUT/<experiment>.png and OUT/<experiment>.csv
+    (n_trajectories, algo, k, mean, std, runs). Prints: the files written and the final
+    mean return per (N, algo).
+
+    Example: gamps report curves --experiment figure2 --out figures
+    """
+    from pathlib import Path
+
+    from gamps_cli.cli.common import out as console
+    from gamps_cli.cli.train import experiment_specs
+    from gamps_cli.report.figures import curves, plot_curves
+
+    g = globals_of(ctx)
+    exp = get_experiment(experiment, g.experiments)
+    store = g.store()
+    specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seeds=seeds)
+    ids = [r.id for sp in specs for r in store.find_runs(sp.cfg.hash(), sp.seed)[-1:] if r.status == "finished"]
+    if not ids:
+        raise NotFoundError(f"no finished runs of experiment {exp.name!r} in the store: run `gamps train --experiment {exp.name}` first")
+    agg = curves(store.iterations_frame(ids))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    png, csv = out / f"{exp.name}.png", out / f"{exp.name}.csv"
+    fig = plot_curves(agg, title=exp.name)
+    _save_atomic(lambda p: fig.savefig(p, dpi=120), png)
+    _save_atomic(lambda p: agg.to_csv(p, index=False), csv)
+    if fmt is TableFormat.csv:
+        agg.to_csv(sys.stdout, index=False)
+    elif fmt is TableFormat.json:
+        sys.stdout.write(to_strict_json(agg.to_dict(orient="records")) + "\n")
+    else:
+        last = agg.sort_values("k").groupby(["n_trajectories", "algo"]).tail(1)
+        t = Table(title=f"{exp.name}: return at the last iteration (mean ± std)")
+        for c in ("N", "algo", "k", "return", "runs"):
+            t.add_column(c)
+        for _, r in last.sort_values(["n_trajectories", "algo"]).iterrows():
+            t.add_row(str(r["n_trajectories"]), r["algo"], str(r["k"]), f"{r['mean']:.3f} ± {r['std']:.3f}", str(r["runs"]))
+        console.print(t)
+        console.print(f"wrote {png} and {csv}", highlight=False)
+
+
+@app.command("weights")
+@handle_errors
+def weights_cmd(
+    ctx: typer.Context,
+    dataset: Annotated[Optional[int], typer.Option("--dataset", help="Gridworld training dataset id [default: the first with N = --n].")] = None,
+    n: Annotated[int, typer.Option("--n", help="Dataset size when no id is given.")] = 1000,
+    q: Annotated[str, typer.Option("--q", help="Score-norm order of the GAMPS weights.")] = "2",
+    out_dir: Annotated[str, typer.Option("--out", help="Directory for the PNG and CSV files.")] = "figures",
+) -> None:
+    """Figure 1b/1c: empirical state-action distribution vs GAMPS weight mass per (s, a).
+
+    Reads: a gridworld training dataset (weights at its behaviour policy). Writes:
+    OUT/weights.png (heatmaps over the 25 states for the two most used upper-area
+    actions) and OUT/weights.csv (state, row, col, action, ml, gamps). Prints: the files.
+
+    Example: gamps report weights --n 1000 --out figures
+    """
+    from pathlib import Path
+
+    from gamps_cli.cli.common import out as console
+    from gamps_cli.domains import get_domain
+    from gamps_cli.errors import MismatchError
+    from gamps_cli.report.figures import plot_weights, top_upper_actions, weight_mass
+    from gamps_cli.weighting import parse_q
+
+    store = globals_of(ctx).store()
+    domain = get_domain("gridworld")
+    if dataset is not None:
+        row = store.get_dataset(dataset)
+        if row.env_id != domain.env_id:
+            raise MismatchError(f"dataset {dataset} is of env {row.env_id}: the weight heatmaps are for {domain.env_id}")
+    else:
+        rows = [r for r in store.datasets(env_id=domain.env_id) if r.n_trajectories == n]
+        if not rows:
+            raise NotFoundError(f"no gridworld training dataset with N = {n}: run `gamps collect gridworld --n {n}` first")
+        row = rows[0]
+    batch = store.load_dataset(row)
+    mass = weight_mass(domain.behaviour_policy(row.policy_seed), batch, domain.gamma, parse_q(q))
+    fig = plot_weights(mass, top_upper_actions(mass))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    png, csv = out / "weights.png", out / "weights.csv"
+    _save_atomic(lambda p: fig.savefig(p, dpi=120), png)
+    _save_atomic(lambda p: mass.to_csv(p, index=False), csv)
+    console.print(f"dataset {row.id}: wrote {png} and {csv}", highlight=False)
+
+
+def _save_atomic(write, path) -> None:
+    """Write through a temporary file in the same directory, then rename."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -1,0 +1,99 @@
+"""`gamps train`: batch policy optimisation, recorded per iteration."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from gamps_cli.cli.common import Format, emit_rows, err, globals_of, handle_errors, progress
+from gamps_cli.config import get_experiment
+
+
+def experiment_specs(exp, *, algo=None, n=None, iterations=None, seed=None, seeds=None, overrides=None):
+    """The (config, seed) grid of an experiment, with command-line overrides."""
+    from gamps_cli.domains import check_positive
+    from gamps_cli.errors import InvalidValueError
+    from gamps_cli.runner import RunSpec
+    from gamps_cli.train import ALGOS, check_algo, make_config
+
+    algos = [check_algo(algo)] if algo else list(exp.algos or ALGOS)
+    for a in algos:
+        check_algo(a)
+    sizes = [check_positive("--n-trajectories", n)] if n is not None else list(exp.sizes or (exp.n_trajectories,))
+    iters = check_positive("--iterations", iterations) if iterations is not None else exp.iterations
+    if seed is not None and seeds is not None:
+        raise InvalidValueError("give --seed S or --seeds K, not both")
+    if seed is not None and seed < 0:
+        raise InvalidValueError(f"--seed must be >= 0, got {seed}")
+    seed_list = [seed] if seed is not None else list(range(check_positive("--seeds", seeds) if seeds is not None else exp.runs))
+    settings = {"policy_seed": exp.policy_seed, "q": exp.q}
+    for key in ("policy_lr", "baseline", "min_ess_ratio"):
+        if key in exp.extra:
+            settings[key] = exp.extra[key]
+    settings.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    specs = []
+    for size in sizes:
+        for a in algos:
+            cfg = make_config(a, exp.env, size, iters, **settings)
+            specs.extend(RunSpec(cfg, s, exp.name) for s in seed_list)
+    return specs
+
+
+@handle_errors
+def train(
+    ctx: typer.Context,
+    algo: Annotated[Optional[str], typer.Option("--algo", "-a", help="gamps | ml | reinforce | gpomdp [default: every algorithm of the experiment].")] = None,
+    env: Annotated[Optional[str], typer.Option("--env", help="Env (short name or Gymnasium id) [default: the experiment's].")] = None,
+    n_trajectories: Annotated[Optional[int], typer.Option("--n-trajectories", "-n", help="Dataset size N [default: the experiment's sizes].")] = None,
+    iterations: Annotated[Optional[int], typer.Option("--iterations", "-k", help="Policy updates K [default: the experiment's].")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="One run with this seed.")] = None,
+    seeds: Annotated[Optional[int], typer.Option("--seeds", help="Runs with seeds 0..K-1 [default: the experiment's runs].")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Parallel worker processes (results are identical for any number).")] = 1,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Take every setting from this experiments.toml entry [default: the file's default].")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue interrupted runs from their last completed iteration.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Redo runs that exist (deletes them first).")] = False,
+    min_ess_ratio: Annotated[Optional[float], typer.Option("--min-ess-ratio", help="Stop a run when ESS/N of the trajectory weights falls below this.")] = None,
+    baseline: Annotated[Optional[str], typer.Option("--baseline", help="Model-free baselines: optimal | none.")] = None,
+    policy_lr: Annotated[Optional[float], typer.Option("--policy-lr", help="Adam learning rate of the policy [default: SPEC's for the env].")] = None,
+    q: Annotated[Optional[str], typer.Option("--q", help="Score-norm order of the GAMPS weights.")] = None,
+    fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
+) -> None:
+    """Run batch policy optimisation (Algorithm 1 and baselines) for every (config, seed).
+
+    Each seed collects its dataset with the behaviour policy (or reuses it), then runs K
+    iterations: weights -> model fit -> Q -> MVG for gamps/ml, importance-weighted
+    REINFORCE / G(PO)MDP otherwise; Adam ascent. Reads: experiments.toml, datasets in the
+    store. Writes: a `runs` row per (config, seed) and an `iterations` row per iteration
+    as it completes (true return, gradient norm, ESS, fit loss, phase times) with the
+    run's checkpoint. A finished (config, seed) is skipped (--force redoes it); an
+    interrupted one needs --resume. Prints: one row per run with its status and final
+    return.
+
+    Example: gamps train --algo gamps --seeds 20
+    """
+    from gamps_cli.runner import execute, plan
+
+    g = globals_of(ctx)
+    exp = get_experiment(experiment, g.experiments)
+    if env is not None:
+        from dataclasses import replace
+
+        from gamps_cli.domains import get_domain
+
+        exp = replace(exp, env=get_domain(env).env_id)
+    specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seed=seed, seeds=seeds,
+                             overrides={"min_ess_ratio": min_ess_ratio, "baseline": baseline, "policy_lr": policy_lr, "q": q})
+    if workers <= 0:
+        from gamps_cli.errors import InvalidValueError
+
+        raise InvalidValueError(f"--workers must be a positive integer, got {workers}")
+    store = g.store()
+    jobs, done = plan(store, specs, resume=resume, force=force)
+    if done:
+        err.print(f"{len(done)} run(s) already done, skipped (--force redoes them)", highlight=False)
+    total = sum(j.spec.cfg.iterations + 1 - j.start_k for j in jobs)
+    with progress(f"train {exp.name}", total) as bar:
+        outcomes = execute(store, jobs, workers=workers, on_iteration=lambda *_: bar.advance(bar.task_ids[0]))
+    rows = [o.as_dict() for o in sorted(done + outcomes, key=lambda o: o.run_id)]
+    emit_rows(rows, fmt, title="runs")
