@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 GAMPS  := $(BIN)/gamps
 
-.PHONY: install test test-slow table1 figure2 figure1 bench bench-quick clean
+.PHONY: install test test-slow table1 figure2 figure1 figure3-minigolf bench bench-quick clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -32,6 +32,11 @@ figure2: $(STAMP)  ## regenerate Figure 2 from scratch (fresh store under gamps-
 	rm -rf gamps-results/figure2
 	$(GAMPS) --home gamps-results/figure2 train --experiment figure2 --workers 2
 	$(GAMPS) --home gamps-results/figure2 report curves --experiment figure2 --out figures
+
+figure3-minigolf: $(STAMP)  ## regenerate Figure 3 (left) from scratch (fresh store under gamps-results/figure3-minigolf)
+	rm -rf gamps-results/figure3-minigolf
+	$(GAMPS) --home gamps-results/figure3-minigolf train --experiment figure3-minigolf --workers 2
+	$(GAMPS) --home gamps-results/figure3-minigolf report curves --experiment figure3-minigolf --out figures
 
 figure1: $(STAMP)  ## Figure 1b/1c: empirical vs GAMPS weight heatmaps
 	$(GAMPS) collect gridworld --n 1000 --seed 0

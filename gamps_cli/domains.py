@@ -12,9 +12,9 @@ import envs
 from envs import gridworld as gw
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import InvalidValueError, UnknownEnvError
-from gamps_cli.models import GridworldEffectModel, TransitionModel
-from gamps_cli.policies import Policy, TabularSoftmaxPolicy
-from gamps_cli.value import evaluate_policy, expected_return
+from gamps_cli.models import GridworldEffectModel, RectifiedLinearGaussianModel, TransitionModel
+from gamps_cli.policies import GaussianPolicy, Policy, RBFFeatures, TabularSoftmaxPolicy
+from gamps_cli.value import evaluate_policy, expected_return, rollout_q
 
 BEHAVIOUR_LOGIT = 20.0
 UPPER_INIT_STD = 0.1
@@ -53,6 +53,10 @@ class Domain(ABC):
     # Optimiser settings of SPEC (Adam): policy learning rate and betas.
     policy_lr: float
     policy_betas: tuple[float, float] = (0.9, 0.999)
+
+    def train_defaults(self) -> dict:
+        """Domain settings of a training run (SPEC), recorded in its config."""
+        return {}
 
 
 class GridworldDomain(Domain):
@@ -114,15 +118,15 @@ class GridworldDomain(Domain):
     policy_lr = 0.2
     policy_betas = (0.9, 0.999)
 
-    def make_model(self) -> GridworldEffectModel:
+    def make_model(self, settings: dict | None = None) -> GridworldEffectModel:
         return GridworldEffectModel()
 
-    def q_values(self, policy, model, batch, generator=None) -> torch.Tensor:
+    def q_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
         """Exact DP under the model's transition tensor, read at the data's (s, a)."""
         q_SA, _ = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
         return q_SA[batch.obs_NT, batch.act_NT]
 
-    def evaluate_return(self, policy, generator=None) -> float:
+    def evaluate_return(self, policy, generator=None, settings: dict | None = None) -> float:
         """Exact J from the initial distribution (DP on the true dynamics)."""
         return float(expected_return(self.true_transitions(), self.rewards(), policy.probs(),
                                      self.initial_distribution(), self.gamma))
@@ -138,7 +142,98 @@ class GridworldDomain(Domain):
         return torch.as_tensor(gw.INITIAL_DIST)
 
 
-_DOMAINS: dict[str, Domain] = {d.name: d for d in (GridworldDomain(),)}
+class MinigolfDomain(Domain):
+    """One-dimensional putting with two friction areas (SPEC §3)."""
+
+    name = "minigolf"
+    env_id = envs.MINIGOLF_ID
+    gamma = 0.99
+    horizon = 20
+    discrete = False
+    policy_lr = 0.08
+    policy_betas = (0.0, 0.999)
+    RBF_CENTRES = (0.0, 4.0, 8.0, 12.0, 16.0, 20.0)
+    RBF_WIDTH = 4.0
+
+    def train_defaults(self) -> dict:
+        return {"model_lr": 0.02, "rollouts": 10, "rollout_horizon": 20, "eval_episodes": 500}
+
+    def behaviour_policy(self, policy_seed: int) -> GaussianPolicy:
+        """theta_mu = 1 on the six RBF features, log std = 0 (no random part)."""
+        feats = RBFFeatures(self.RBF_CENTRES, self.RBF_WIDTH)
+        theta = torch.cat([torch.ones(len(self.RBF_CENTRES), dtype=torch.float64), torch.zeros(1, dtype=torch.float64)])
+        return GaussianPolicy(theta, feats, len(self.RBF_CENTRES), 1)
+
+    def collect(self, policy: Policy, n: int, rng: np.random.Generator) -> TrajectoryBatch:
+        from envs import minigolf as mg
+
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        H = self.horizon
+        x = mg.sample_initial(gen, (n,))
+        obs, act, nxt = (torch.zeros(n, H, 1, dtype=torch.float64) for _ in range(3))
+        rew = torch.zeros(n, H, dtype=torch.float64)
+        term = torch.zeros(n, H, dtype=torch.bool)
+        mask = torch.zeros(n, H, dtype=torch.bool)
+        alive = torch.ones(n, dtype=torch.bool)
+        for t in range(H):
+            a = policy.sample(x[:, None], gen)  # [n, 1], the sampled (unclipped) action
+            x2, r, done = mg.step_batch(x, a[:, 0], gen)
+            mask[:, t] = alive
+            obs[:, t, 0], act[:, t], nxt[:, t, 0], rew[:, t], term[:, t] = x, a, x2, r, done
+            alive = alive & ~done
+            x = torch.where(done, x, x2)
+        trunc = torch.zeros_like(term)
+        trunc[:, H - 1] = alive
+        for v in (obs, act, nxt):
+            v[~mask] = 0.0
+        rew[~mask], term[~mask] = 0.0, False
+        logp = policy.log_prob(obs, act)
+        return TrajectoryBatch(obs_NT=obs, act_NT=act, rew_NT=rew, next_obs_NT=nxt, terminated_NT=term,
+                               truncated_NT=trunc, logp_b_NT=torch.where(mask, logp, torch.zeros_like(logp)), mask_NT=mask)
+
+    def make_model(self, settings: dict | None = None) -> RectifiedLinearGaussianModel:
+        lr = (settings or {}).get("model_lr", self.train_defaults()["model_lr"])
+        return RectifiedLinearGaussianModel(lr=lr)
+
+    def q_values(self, policy, model, batch, generator, settings: dict | None = None) -> torch.Tensor:
+        """Monte Carlo Q from M imagined rollouts of H steps per (s, a) of the batch."""
+        from envs import minigolf as mg
+
+        st = {**self.train_defaults(), **(settings or {})}
+        m = batch.mask_NT
+        q = rollout_q(policy, model, batch.obs_NT[m], batch.act_NT[m], rollouts=int(st["rollouts"]),
+                      horizon=int(st["rollout_horizon"]), gamma=self.gamma, reward_fn=mg.reward_and_termination,
+                      generator=generator)
+        out = torch.zeros(m.shape, dtype=torch.float64)
+        out[m] = q
+        return out
+
+    def evaluate_return(self, policy, generator, settings: dict | None = None) -> float:
+        """Monte Carlo return on the real env over ``eval_episodes`` episodes; every draw is
+        made up front from ``generator``, so policies evaluated with the same generator
+        seed meet the same initial states and noise (common random numbers)."""
+        from envs import minigolf as mg
+
+        st = {**self.train_defaults(), **(settings or {})}
+        n, H = int(st["eval_episodes"]), self.horizon
+        x = mg.sample_initial(generator, (n,))
+        eps = mg.sample_noise(generator, (H, n))
+        z = torch.randn((H, n, 1), generator=generator, dtype=torch.float64)
+        ret = torch.zeros(n, dtype=torch.float64)
+        alive = torch.ones(n, dtype=torch.bool)
+        disc = 1.0
+        for t in range(H):
+            a = policy.sample_with(x[:, None], z[t])[:, 0]
+            x2 = mg.next_state(x, a, eps[t])
+            r, done = mg.reward_and_termination(x, x2)
+            ret = ret + torch.where(alive, disc * r, torch.zeros_like(r))
+            alive = alive & ~done
+            x = torch.where(done, x, x2)
+            disc *= self.gamma
+        return float(ret.mean())
+
+
+_DOMAINS: dict[str, Domain] = {d.name: d for d in (GridworldDomain(), MinigolfDomain())}
 _ALIASES = {d.env_id: d.name for d in _DOMAINS.values()}
 
 

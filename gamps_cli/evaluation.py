@@ -68,3 +68,30 @@ def gridworld_metrics(
         lp = model.log_prob(validation.obs_NT, validation.act_NT, validation.next_obs_NT)
         out["heldout_nll"] = float(-lp[validation.mask_NT].mean())
     return out
+
+
+MC_METRICS = ("heldout_nll", "train_nll", "cosine_oracle_mc")
+NOT_APPLICABLE_MC = ("accuracy", "q_mse", "cosine_exact")
+"""Metrics that need exact DP (tabular dynamics): not computed on continuous envs."""
+
+
+def continuous_metrics(domain, policy: Policy, model, train: TrajectoryBatch, validation: TrajectoryBatch | None,
+                       generator: torch.Generator) -> dict[str, float]:
+    """What applies on a continuous env: the model's mean NLL on training and held-out
+    transitions, and the cosine between the MVG with the model's Monte Carlo Q and the
+    MVG with Monte Carlo Q from the true dynamics (same rollout settings)."""
+    from gamps_cli.models import MinigolfTrueDynamics
+
+    def mean_nll(b: TrajectoryBatch) -> float:
+        return float(-model.log_prob(b.obs_NT, b.act_NT, b.next_obs_NT)[b.mask_NT].mean())
+
+    q_model = domain.q_values(policy, model, train, generator)
+    q_true = domain.q_values(policy, MinigolfTrueDynamics(), train, generator)
+    out = {
+        "train_nll": mean_nll(train),
+        "cosine_oracle_mc": float(cosine_similarity(mvg_estimate(policy, train, q_model, domain.gamma),
+                                                    mvg_estimate(policy, train, q_true, domain.gamma))),
+    }
+    if validation is not None:
+        out["heldout_nll"] = mean_nll(validation)
+    return out

@@ -251,7 +251,7 @@ class RectifiedLinearGaussianModel(TransitionModel):
         for steps in range(1, self.max_steps + 1):
             opt.zero_grad()
             loss = loss_fn()
-            lv = float(loss)
+            lv = float(loss.detach())
             if lv < best - self.tol:
                 best, best_params, since = lv, (V_mu.detach().clone(), V_ls.detach().clone()), 0
             else:

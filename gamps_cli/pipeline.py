@@ -9,7 +9,8 @@ from typing import Callable, Iterable
 
 from gamps_cli.domains import Domain, GridworldDomain, check_positive, data_rng, get_domain
 from gamps_cli.errors import InvalidValueError, MismatchError
-from gamps_cli.evaluation import gridworld_metrics
+from gamps_cli.evaluation import NOT_APPLICABLE_MC, continuous_metrics, gridworld_metrics
+from gamps_cli.train import iteration_generator
 from gamps_cli.models import GridworldEffectModel
 from gamps_cli.store import DatasetRow, EvaluationRow, ModelRow, Store
 from gamps_cli.weighting import check_weighting, transition_weights
@@ -136,15 +137,20 @@ def evaluate_models(store: Store, models: list[ModelRow], *, force: bool = False
 def _evaluate_one(store: Store, mo: ModelRow) -> EvaluationRow:
     domain = get_domain(mo.env_id)
     ds = store.get_dataset(mo.dataset_id)
-    if not isinstance(domain, GridworldDomain):
-        raise MismatchError(f"model {mo.id} is of env {mo.env_id}: gradient evaluation needs exact DP, available for gridworld only")
     model = domain.make_model()
     model.load_state_dict(store.load_model_state(mo))
     train = store.load_dataset(ds)
     val_row = store.validation_for(ds.id)
     validation = store.load_dataset(val_row) if val_row else None
     policy = domain.behaviour_policy(ds.policy_seed)
-    metrics = gridworld_metrics(domain, policy, model, train, validation)
-    config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "references": ["oracle", "exact"],
-              "validation": val_row.id if val_row else None}
+    if isinstance(domain, GridworldDomain):
+        metrics = gridworld_metrics(domain, policy, model, train, validation)
+        config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "references": ["oracle", "exact"],
+                  "validation": val_row.id if val_row else None}
+    else:
+        gen = iteration_generator(ds.seed, 0, 2)
+        metrics = continuous_metrics(domain, policy, model, train, validation, gen)
+        config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "references": ["oracle_mc"],
+                  "validation": val_row.id if val_row else None, "not_applicable": list(NOT_APPLICABLE_MC),
+                  "why": "accuracy, Q MSE and the exact gradient need exact DP (tabular dynamics)"}
     return store.add_evaluation(model=mo, validation_id=val_row.id if val_row else None, metrics=metrics, config=config)

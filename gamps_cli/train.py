@@ -88,8 +88,15 @@ class TrainConfig:
 def make_config(algo: str, env: str, n_trajectories: int, iterations: int, **overrides: Any) -> TrainConfig:
     """A config with the domain's SPEC defaults (learning rates, betas) unless overridden."""
     domain = get_domain(env)
-    base = {"policy_lr": domain.policy_lr, "policy_betas": tuple(domain.policy_betas)}
+    base: dict[str, Any] = {"policy_lr": domain.policy_lr, "policy_betas": tuple(domain.policy_betas)}
+    extra = dict(domain.train_defaults())
+    for key in list(overrides):
+        if key in extra:
+            value = overrides.pop(key)
+            if value is not None:
+                extra[key] = value
     base.update({k: v for k, v in overrides.items() if v is not None})
+    base["extra"] = {**extra, **base.get("extra", {})}
     if "q" in base:
         base["q"] = parse_q(base["q"])
     return TrainConfig(algo=check_algo(algo), env=domain.env_id, n_trajectories=n_trajectories,
@@ -139,7 +146,8 @@ class Loop:
         self.policy0 = self.domain.behaviour_policy(cfg.policy_seed)
         self.theta = self.policy0.theta.clone().requires_grad_(True)
         self.opt = torch.optim.Adam([self.theta], lr=cfg.policy_lr, betas=tuple(cfg.policy_betas))
-        self.model = self.domain.make_model() if cfg.algo in ("gamps", "ml") else None
+        self.settings = {**self.domain.train_defaults(), **cfg.extra}
+        self.model = self.domain.make_model(self.settings) if cfg.algo in ("gamps", "ml") else None
         self.k = 0
         if state is not None:
             self.load_state(state)
@@ -163,7 +171,7 @@ class Loop:
 
     # -- one iteration ------------------------------------------------------------
     def evaluate(self, k: int) -> float:
-        return self.domain.evaluate_return(self.policy, iteration_generator(self.seed, k, 1))
+        return self.domain.evaluate_return(self.policy, iteration_generator(self.seed, k, 1), self.settings)
 
     def gradient(self) -> tuple[torch.Tensor, float, float | None, dict[str, float]]:
         """(gradient, ESS, fit loss, phase times) at the current theta."""
@@ -178,7 +186,7 @@ class Loop:
             fit_loss = self.model.fit(batch, w).loss
             times["fit"] = _lap(t)
             t = time.perf_counter()
-            q_NT = self.domain.q_values(policy, self.model, batch, iteration_generator(self.seed, self.k, 0))
+            q_NT = self.domain.q_values(policy, self.model, batch, iteration_generator(self.seed, self.k, 0), self.settings)
             times["q"] = _lap(t)
             t = time.perf_counter()
             coeff = mvg_coefficients(importance_weights(policy, batch), q_NT, batch.mask_NT, self.domain.gamma)

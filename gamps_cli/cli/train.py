@@ -27,15 +27,12 @@ def experiment_specs(exp, *, algo=None, n=None, iterations=None, seed=None, seed
     if seed is not None and seed < 0:
         raise InvalidValueError(f"--seed must be >= 0, got {seed}")
     seed_list = [seed] if seed is not None else list(range(check_positive("--seeds", seeds) if seeds is not None else exp.runs))
-    settings = {"policy_seed": exp.policy_seed, "q": exp.q}
-    for key in ("policy_lr", "baseline", "min_ess_ratio"):
-        if key in exp.extra:
-            settings[key] = exp.extra[key]
+    settings = {"policy_seed": exp.policy_seed, "q": exp.q, **exp.extra}
     settings.update({k: v for k, v in (overrides or {}).items() if v is not None})
     specs = []
     for size in sizes:
         for a in algos:
-            cfg = make_config(a, exp.env, size, iters, **settings)
+            cfg = make_config(a, exp.env, size, iters, **dict(settings))
             specs.extend(RunSpec(cfg, s, exp.name) for s in seed_list)
     return specs
 
