@@ -210,6 +210,5 @@ def _execute_pool(jobs, batches, workers, write, results, store) -> None:
                         results[run_id] = (status, reason)
                         store.set_run_status(run_id, status, reason)
             except BaseException:
-                for f in pending:
-                    f.cancel()
+                pool.shutdown(wait=False, cancel_futures=True)
                 raise

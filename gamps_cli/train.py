@@ -180,7 +180,10 @@ class Loop:
         rho_N = trajectory_importance(policy, batch)
         fit_loss = None
         if cfg.algo in ("gamps", "ml"):
-            w = transition_weights(cfg.algo, policy, batch, self.domain.gamma, cfg.q)
+            try:
+                w = transition_weights(cfg.algo, policy, batch, self.domain.gamma, cfg.q)
+            except InvalidValueError as e:  # all weights 0 (or non-finite): nothing left to fit
+                raise Diverged(f"{e} (iteration {self.k})") from None
             times["weights"] = _lap(t)
             t = time.perf_counter()
             fit_loss = self.model.fit(batch, w).loss
