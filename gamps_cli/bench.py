@@ -25,7 +25,8 @@ from gamps_cli.domains import get_domain
 from gamps_cli.report.tables import table1_frame
 from gamps_cli.store import Store, code_version, package_versions
 
-TARGETS = {"table1_total_s": 15.0, "gamps_iteration_gridworld_n1000_ms": 20.0, "figure2_grid_s": 300.0}
+TARGETS = {"table1_total_s": 15.0, "gamps_iteration_gridworld_n1000_ms": 20.0, "figure2_grid_s": 300.0,
+           "gamps_iteration_minigolf_n50_ms": 50.0, "figure3_minigolf_grid_s": 180.0}
 
 
 def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
@@ -56,19 +57,19 @@ def bench_table1() -> dict[str, Any]:
             "stages_s": stages, "total_s": total, "cosine_oracle": cos}
 
 
-def bench_gamps_iteration(n: int = 1000, iterations: int = 30) -> dict[str, Any]:
-    """Wall time of one GAMPS iteration on the gridworld (one torch thread, as in runs)."""
+def bench_gamps_iteration(env: str = "gridworld", n: int = 1000, iterations: int = 30) -> dict[str, Any]:
+    """Wall time of one GAMPS iteration (one torch thread, as in runs)."""
     import statistics
 
     from gamps_cli.domains import data_rng
     from gamps_cli.train import Loop, make_config
 
-    domain = get_domain("gridworld")
+    domain = get_domain(env)
     batch = domain.collect(domain.behaviour_policy(0), n, data_rng(0, "train"))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        loop = Loop(make_config("gamps", "gridworld", n, iterations), batch, 0)
+        loop = Loop(make_config("gamps", env, n, iterations), batch, 0)
         loop.step()  # warm-up (imports, allocator)
         times, phases = [], {}
         for _ in range(iterations - 1):
@@ -78,16 +79,17 @@ def bench_gamps_iteration(n: int = 1000, iterations: int = 30) -> dict[str, Any]
                 phases.setdefault(k, []).append(v)
     finally:
         torch.set_num_threads(threads)
-    return {"n_trajectories": n, "median_ms": 1e3 * statistics.median(times), "max_ms": 1e3 * max(times),
+    return {"env": env, "n_trajectories": n, "median_ms": 1e3 * statistics.median(times), "max_ms": 1e3 * max(times),
             "phases_median_ms": {k: 1e3 * statistics.median(v) for k, v in phases.items()}}
 
 
-def bench_figure2(workers: int = 2) -> dict[str, Any]:
-    """The whole figure2 grid (4 algorithms x 4 sizes x 20 seeds x 30 iterations) on a fresh store."""
+def bench_grid(name: str = "figure2", workers: int = 2) -> dict[str, Any]:
+    """A whole experiment grid (e.g. figure2: 4 algorithms x 4 sizes x 20 seeds x 30
+    iterations) on a fresh store, data collection included."""
     from gamps_cli.cli.train import experiment_specs
     from gamps_cli.runner import execute, plan
 
-    exp = get_experiment("figure2")
+    exp = get_experiment(name)
     specs = experiment_specs(exp)
     with tempfile.TemporaryDirectory() as home:
         store = Store.open(f"sqlite:///{home}/gamps.db", home)
@@ -138,9 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     results["table1"] = bench_table1()
     if not args.skip_cli:
         results["table1_cli"] = bench_table1_cli()
-    results["gamps_iteration"] = bench_gamps_iteration()
+    results["gamps_iteration"] = bench_gamps_iteration("gridworld", 1000)
+    results["gamps_iteration_minigolf"] = bench_gamps_iteration("minigolf", 50)
     if not args.quick:
-        results["figure2"] = bench_figure2()
+        results["figure2"] = bench_grid("figure2")
+        results["figure3_minigolf"] = bench_grid("figure3-minigolf")
     t1 = results["table1"]
     print(f"Table 1 protocol ({t1['runs']} runs x {t1['n_trajectories']}+{t1['n_validation']} trajectories, in process): "
           f"{t1['total_s']:.2f} s (target < {TARGETS['table1_total_s']:.0f} s)")
@@ -155,12 +159,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"One GAMPS iteration, gridworld N = {it['n_trajectories']}: median {it['median_ms']:.1f} ms "
           f"(target < {TARGETS['gamps_iteration_gridworld_n1000_ms']:.0f} ms); phases "
           + ", ".join(f"{k} {v:.1f}" for k, v in it["phases_median_ms"].items() if k != "total"))
-    ok = t1["total_s"] < TARGETS["table1_total_s"] and it["median_ms"] < TARGETS["gamps_iteration_gridworld_n1000_ms"]
+    mg = results["gamps_iteration_minigolf"]
+    print(f"One GAMPS iteration, minigolf N = {mg['n_trajectories']} (M = 10, H = 20): median {mg['median_ms']:.1f} ms "
+          f"(target < {TARGETS['gamps_iteration_minigolf_n50_ms']:.0f} ms); phases "
+          + ", ".join(f"{k} {v:.1f}" for k, v in mg["phases_median_ms"].items() if k != "total"))
+    ok = (t1["total_s"] < TARGETS["table1_total_s"] and it["median_ms"] < TARGETS["gamps_iteration_gridworld_n1000_ms"]
+          and mg["median_ms"] < TARGETS["gamps_iteration_minigolf_n50_ms"])
     if "figure2" in results:
         f2 = results["figure2"]
         print(f"figure2 grid ({f2['runs']} runs x 30 iterations, {f2['workers']} workers): {f2['total_s']:.1f} s "
               f"(target < {TARGETS['figure2_grid_s']:.0f} s)")
-        ok = ok and f2["total_s"] < TARGETS["figure2_grid_s"]
+        f3 = results["figure3_minigolf"]
+        print(f"figure3-minigolf grid ({f3['runs']} runs x 30 iterations, {f3['workers']} workers): {f3['total_s']:.1f} s "
+              f"(target < {TARGETS['figure3_minigolf_grid_s']:.0f} s)")
+        ok = ok and f2["total_s"] < TARGETS["figure2_grid_s"] and f3["total_s"] < TARGETS["figure3_minigolf_grid_s"]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))

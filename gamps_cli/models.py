@@ -138,6 +138,8 @@ class GridworldEffectModel(TransitionModel):
             sel = ga == a
             if not bool(sel.any()):
                 continue
+            if _stationarity(gw_[sel].numpy(), gc[sel].numpy().astype(float), p[a].numpy()) < 1e-12:
+                continue  # EM already reached the optimum of this action
             row, stat, nit = _solve_simplex_row(gw_[sel].numpy(), gc[sel].numpy().astype(float), p[a].numpy(), self.tol)
             p[a] = torch.from_numpy(row)
             converged &= stat < 1e-8
@@ -167,9 +169,15 @@ def _solve_simplex_row(w: np.ndarray, C: np.ndarray, p0: np.ndarray, tol: float)
                    options={"ftol": tol, "maxiter": 500})
     p = np.clip(res.x, 0.0, None)
     p = p / p.sum()
-    # Stationarity in the softmax logits: d f / d W_m = p_m (grad_m - 1) (grad . p = 1).
+    return p, _stationarity(w, C, p), int(res.nit)
+
+
+def _stationarity(w: np.ndarray, C: np.ndarray, p: np.ndarray) -> float:
+    """Largest gradient of the weight-normalised objective in the softmax logits:
+    ``d f / d W_m = p_m (grad_m - 1)`` (``grad . p = 1``); 0 at the optimum."""
+    w = w / w.sum()
     grad = C.T @ (w / np.maximum(C @ p, 1e-300))
-    return p, float(np.abs(p * (grad - 1.0)).max()), int(res.nit)
+    return float(np.abs(p * (grad - 1.0)).max())
 
 
 class RectifiedLinearGaussianModel(TransitionModel):

@@ -23,8 +23,8 @@ import torch
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import Domain, get_domain
 from gamps_cli.errors import InvalidValueError
-from gamps_cli.gradients import BASELINES, gpomdp, mvg_coefficients, reinforce
-from gamps_cli.weighting import ess, importance_weights, log_ratios, parse_q, trajectory_importance, transition_weights
+from gamps_cli.gradients import BASELINES, gpomdp, mvg_coefficients, per_decision_weights, reinforce, trajectory_weights
+from gamps_cli.weighting import ess, log_ratios, parse_q, transition_weights
 
 ALGOS = ("gamps", "ml", "reinforce", "gpomdp")
 
@@ -177,11 +177,13 @@ class Loop:
         """(gradient, ESS, fit loss, phase times) at the current theta."""
         cfg, batch, policy, times = self.cfg, self.batch, self.policy, {}
         t = time.perf_counter()
-        rho_N = trajectory_importance(policy, batch)
+        lr = log_ratios(policy, batch)  # once per iteration: all importance weights derive from it
+        rho_N = trajectory_weights(lr, batch.mask_NT)
         fit_loss = None
         if cfg.algo in ("gamps", "ml"):
+            rho_NT = per_decision_weights(lr, batch.mask_NT)
             try:
-                w = transition_weights(cfg.algo, policy, batch, self.domain.gamma, cfg.q)
+                w = transition_weights(cfg.algo, policy, batch, self.domain.gamma, cfg.q, rho_NT)
             except InvalidValueError as e:  # all weights 0 (or non-finite): nothing left to fit
                 raise Diverged(f"{e} (iteration {self.k})") from None
             times["weights"] = _lap(t)
@@ -192,12 +194,11 @@ class Loop:
             q_NT = self.domain.q_values(policy, self.model, batch, iteration_generator(self.seed, self.k, 0), self.settings)
             times["q"] = _lap(t)
             t = time.perf_counter()
-            coeff = mvg_coefficients(importance_weights(policy, batch), q_NT, batch.mask_NT, self.domain.gamma)
+            coeff = mvg_coefficients(rho_NT, q_NT, batch.mask_NT, self.domain.gamma)
             g = policy.weighted_score_sum(batch.obs_NT, batch.act_NT, coeff)
         else:
             m = batch.mask_NT
             score = policy.score(batch.obs_NT, batch.act_NT) * m[..., None]
-            lr = log_ratios(policy, batch)
             rew = torch.where(m, batch.rew_NT, torch.zeros_like(batch.rew_NT))
             if cfg.algo == "reinforce":
                 g = reinforce(score, lr, rew, m, self.domain.gamma, baseline=cfg.baseline)

@@ -75,22 +75,27 @@ def ml_weights(batch: TrajectoryBatch) -> torch.Tensor:
 
 
 def gradient_aware_weights(
-    policy: Policy, batch: TrajectoryBatch, gamma: float, q: float = 2.0
+    policy: Policy, batch: TrajectoryBatch, gamma: float, q: float = 2.0, rho_NT: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """The GAMPS weights of Eq. 2, ``[N, T]`` (unnormalised, 0 on padding)."""
+    """The GAMPS weights of Eq. 2, ``[N, T]`` (unnormalised, 0 on padding).
+
+    ``rho_NT``: the per-decision importance weights when the caller has them already.
+    """
     mask = batch.mask_NT
     norms = policy.score_norm(batch.obs_NT, batch.act_NT, q)
     norms = torch.where(mask, norms, torch.zeros_like(norms))
     disc = gamma ** torch.arange(batch.horizon, dtype=torch.float64)
-    return disc * importance_weights(policy, batch) * norms.cumsum(1) * mask
+    rho = importance_weights(policy, batch) if rho_NT is None else rho_NT
+    return disc * rho * norms.cumsum(1) * mask
 
 
 def transition_weights(
-    weighting: str, policy: Policy, batch: TrajectoryBatch, gamma: float, q: float = 2.0
+    weighting: str, policy: Policy, batch: TrajectoryBatch, gamma: float, q: float = 2.0,
+    rho_NT: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Normalised weights of the named weighting (``ml`` or ``gamps``)."""
     check_weighting(weighting)
-    w = ml_weights(batch) if weighting == "ml" else gradient_aware_weights(policy, batch, gamma, q)
+    w = ml_weights(batch) if weighting == "ml" else gradient_aware_weights(policy, batch, gamma, q, rho_NT)
     return normalise(w)
 
 
