@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-cli", action="store_true", help="skip the command-line timing")
     ap.add_argument("--quick", action="store_true", help="skip the long grids (figure2)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    torch.set_num_threads(1)  # as the CLI does (see gamps_cli.cli._set_threads)
     results: dict[str, Any] = {
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         "code_version": code_version(), "packages": package_versions(), "targets": TARGETS,

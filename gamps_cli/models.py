@@ -192,7 +192,7 @@ class RectifiedLinearGaussianModel(TransitionModel):
 
     kind = "rectified-linear-gaussian"
 
-    def __init__(self, *, lr: float = 0.02, max_steps: int = 2000, patience: int = 20, tol: float = 1e-9) -> None:
+    def __init__(self, *, lr: float = 0.02, max_steps: int = 3000, patience: int = 200, tol: float = 1e-10) -> None:
         self.V_mu = torch.zeros(3, dtype=DTYPE)
         self.V_logsig = torch.zeros(3, dtype=DTYPE)
         self.lr, self.max_steps, self.patience, self.tol = lr, max_steps, patience, tol

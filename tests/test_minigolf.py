@@ -489,11 +489,7 @@ def test_weights_pull_the_fit_to_the_weighted_regime(two_regimes):
 @pytest.mark.parametrize("name", [
     "uniform",
     "near",
-    pytest.param("far", marks=pytest.mark.xfail(strict=True, reason=(
-        "library defect: RectifiedLinearGaussianModel.fit stops after 21 Adam steps (patience 20 "
-        "counted from the start, the first steps overshoot) and returns the weighted-least-squares "
-        "start with converged=True; the weighted NLL is 5.8e-4 above the optimum "
-        "(patience=200 reaches it)"))),
+    "far",
 ])
 def test_weighted_fit_reaches_the_optimum(two_regimes, name):
     """The fit is the argmax of the weighted likelihood (Eq. 2): BFGS from the fitted
@@ -651,11 +647,6 @@ def test_short_run_improves_the_return(runs, algo):
     assert records[-1].ret > records[0].ret + 10.0, [round(r.ret, 2) for r in records]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "library defect (gamps_cli/models.py, RectifiedLinearGaussianModel.fit): at iteration 9 of "
-    "this run the warm-started fit stops after 21 Adam steps without moving (patience 20 "
-    "counted from the start; the first lr-sized steps raise the loss) and keeps the previous "
-    "model: weighted NLL 0.2110 where 0.1900 is reachable (patience=300)"))
 def test_every_gamps_fit_of_the_run_reaches_the_optimum(runs, batch50):
     """Eq. 2: the model of iteration k maximises the weighted likelihood at theta_k. The
     weights at theta_k are rebuilt from the checkpoints (theta_k is in checkpoint k-1, the

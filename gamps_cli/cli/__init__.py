@@ -31,6 +31,22 @@ def _main(
     experiments: Annotated[Optional[str], typer.Option("--experiments", envvar="GAMPS_EXPERIMENTS", help="Path of experiments.toml [default: ./experiments.toml, else the packaged one].")] = None,
 ) -> None:
     ctx.obj = Globals(db=db, home=home, experiments=experiments)
+    _set_threads()
+
+
+def _set_threads() -> None:
+    """One torch thread unless GAMPS_TORCH_THREADS says otherwise: the tensors here are
+    small, and on this class of machine a second intra-op thread makes every operation
+    about 100x slower (thread wake-ups), besides making results depend on the count."""
+    import os
+
+    import torch
+
+    try:
+        n = int(os.environ.get("GAMPS_TORCH_THREADS", "1"))
+    except ValueError:
+        n = 1
+    torch.set_num_threads(max(1, n))
 
 
 app.command("collect")(_collect.collect)

@@ -1,0 +1,7 @@
+"""Test-session settings."""
+
+import torch
+
+# As the CLI does (gamps_cli.cli._set_threads): one intra-op thread. The tensors are small
+# and a second thread slows every operation down by orders of magnitude on 2-core VMs.
+torch.set_num_threads(1)
