@@ -184,15 +184,15 @@ class RectifiedLinearGaussianModel(TransitionModel):
     """Minigolf's model class (SPEC §3): ``x' = x - max(0, eps)``,
     ``eps ~ N(mu(x, a), sigma(x, a))`` with ``mu`` and ``log sigma`` affine in ``(x, a)``.
 
-    Fitted by the weighted Gaussian log-likelihood of the travelled distance ``x - x'``
-    with Adam (SPEC: lr 0.02), full batch, warm-started from the previous fit (the first
-    fit starts from weighted least squares); it stops when ``patience`` steps bring no
-    improvement above ``tol`` or after ``max_steps``.
+    Fitted by the weighted Gaussian log-likelihood of the travelled distance ``x - x'``,
+    full batch, warm-started from the previous fit (the first fit starts from weighted
+    least squares): Adam with the SPEC's learning rate 0.02 until ``patience`` steps bring
+    no improvement above ``tol`` (at most ``max_steps``), then L-BFGS to the argmax.
     """
 
     kind = "rectified-linear-gaussian"
 
-    def __init__(self, *, lr: float = 0.02, max_steps: int = 3000, patience: int = 200, tol: float = 1e-10) -> None:
+    def __init__(self, *, lr: float = 0.02, max_steps: int = 25, patience: int = 10, tol: float = 1e-10) -> None:
         self.V_mu = torch.zeros(3, dtype=DTYPE)
         self.V_logsig = torch.zeros(3, dtype=DTYPE)
         self.lr, self.max_steps, self.patience, self.tol = lr, max_steps, patience, tol
@@ -249,12 +249,13 @@ class RectifiedLinearGaussianModel(TransitionModel):
             self.V_logsig = torch.tensor([0.0, 0.0, 0.5 * math.log(max(var, 1e-8))], dtype=DTYPE)
         V_mu = self.V_mu.clone().requires_grad_(True)
         V_ls = self.V_logsig.clone().requires_grad_(True)
-        opt = torch.optim.Adam([V_mu, V_ls], lr=self.lr)
 
         def loss_fn():
             mu, ls = self.params(obs, act, V_mu, V_ls)
             return -(w * self._log_density(d, mu, ls)).sum()
 
+        # Phase 1: Adam with the SPEC's learning rate, until `patience` steps bring no gain.
+        opt = torch.optim.Adam([V_mu, V_ls], lr=self.lr)
         best, best_params, since, steps = math.inf, (V_mu.detach().clone(), V_ls.detach().clone()), 0, 0
         for steps in range(1, self.max_steps + 1):
             opt.zero_grad()
@@ -268,9 +269,33 @@ class RectifiedLinearGaussianModel(TransitionModel):
                     break
             loss.backward()
             opt.step()
+        # Phase 2: L-BFGS from Adam's best point to the argmax of Eq. 2 (6 parameters: a
+        # few ms, where Adam alone oscillates around the optimum for thousands of steps).
+        with torch.no_grad():
+            V_mu.copy_(best_params[0])
+            V_ls.copy_(best_params[1])
+        lbfgs = torch.optim.LBFGS([V_mu, V_ls], lr=1.0, max_iter=200, tolerance_grad=1e-10,
+                                  tolerance_change=1e-14, history_size=20, line_search_fn="strong_wolfe")
+
+        def closure():
+            lbfgs.zero_grad()
+            loss = loss_fn()
+            loss.backward()
+            return loss
+
+        lbfgs.step(closure)
+        with torch.no_grad():
+            final = float(loss_fn())
+        if math.isfinite(final) and final <= best:
+            best, best_params = final, (V_mu.detach().clone(), V_ls.detach().clone())
         self.V_mu, self.V_logsig = best_params
         self.fitted = True
-        return FitResult(loss=best, iterations=steps, converged=since >= self.patience)
+        grad_ok = True
+        Vm, Vl = best_params[0].clone().requires_grad_(True), best_params[1].clone().requires_grad_(True)
+        mu, ls = self.params(obs, act, Vm, Vl)
+        gm, gl = torch.autograd.grad(-(w * self._log_density(d, mu, ls)).sum(), (Vm, Vl))
+        grad_ok = float(torch.cat([gm, gl]).abs().max()) < 1e-6
+        return FitResult(loss=best, iterations=steps, converged=grad_ok)
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "V_mu": self.V_mu.tolist(), "V_logsig": self.V_logsig.tolist(), "fitted": self.fitted}

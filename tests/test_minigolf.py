@@ -109,8 +109,8 @@ def random_policy(seed: int, log_std: float) -> GaussianPolicy:
 
 
 def stuck_policy() -> GaussianPolicy:
-    """Mean -50 * sum(phi) < 0 everywhere, std e^-10: every action clips to 1e-5 m/s-scale
-    putts that roll < 1e-10 m, so the ball never reaches the hole."""
+    """Mean -50 * sum(phi) < 0 everywhere, std e^-10: every action clips to 1e-5, a putt
+    that rolls < 1e-10 m, so the ball never reaches the hole."""
     theta = torch.cat([torch.full((6,), -50.0, dtype=F64), torch.tensor([-10.0], dtype=F64)])
     return GaussianPolicy(theta, RBFFeatures(REF_CENTRES, REF_WIDTH), 6, 1)
 
@@ -368,14 +368,16 @@ def env_q(policy, x0, a0, n, generator):
     return float(ret.mean()), float(ret.std())
 
 
-MC_PAIRS = [(0.5, 0.3), (1.0, 6.0), (1.5, 2.0), (2.0, 1.0), (3.0, 2.6), (8.0, 2.0), (12.0, 2.5), (14.0, 3.0), (16.5, 4.2),
-            (18.0, 5.0), (19.5, 8.0)]
+MC_PAIRS = [(0.5, 0.3), (1.0, 6.0), (1.5, 2.0), (2.0, 1.0), (3.0, 2.6), (8.0, 2.0), (12.0, 2.5),
+            (14.0, 3.0), (16.5, 4.2), (18.0, 5.0), (19.5, 8.0)]
 
 
 @pytest.mark.parametrize("policy_name", ["behaviour", "random_logstd-0.4"])
 def test_true_dynamics_q_matches_env_monte_carlo(policy_name):
-    """Measured (behaviour policy): |diff| / SE_diff <= 2.2, SE_diff <= 1.05 (returns in
-    [-100, 0], so 4 SE ~ 4 return units on values between -100 and -1)."""
+    """M = 4000 imagined rollouts against 4000 real-env episodes per (s, a); near, far and
+    boundary-crossing states, actions up to 8 (clipped to 5). Measured: |diff| / SE_diff
+    <= 2.6 (behaviour) and <= 1.2 (random policy), SE_diff <= 1.10 return units, on Q values
+    from -91 to -19: the test resolves errors of ~4 return units."""
     policy = POLICIES[policy_name]()
     M, n_env = 4000, 4000
     obs = torch.tensor([p[0] for p in MC_PAIRS], dtype=F64)[:, None]
@@ -388,11 +390,12 @@ def test_true_dynamics_q_matches_env_monte_carlo(policy_name):
         se = sd * math.sqrt(1 / M + 1 / n_env)
         assert se < 1.5  # measured <= 1.11: the test resolves errors of a few return units
         assert abs(qi - mean) <= 4 * se + 1e-9, (x0, a0, qi, mean, se)
-    # clipping: an action above 5 is the same putt as 5 (identical draws)
+    # clipping: an action above 5 is the same putt as 5 (the same draws as the last pair's)
+    draws = draw_rollout_noise(MinigolfTrueDynamics(), 1, len(MC_PAIRS), M, HORIZON, torch.Generator().manual_seed(13))
     q5 = rollout_q(policy, MinigolfTrueDynamics(), obs[-1:], torch.tensor([[5.0]], dtype=F64), rollouts=M,
                    horizon=HORIZON, gamma=GAMMA, reward_fn=mg.reward_and_termination,
-                   noise={k: v[:, -1:] for k, v in draw_rollout_noise(MinigolfTrueDynamics(), 1, len(MC_PAIRS), M, HORIZON, torch.Generator().manual_seed(13)).items()})
-    assert float(q5[0]) == pytest.approx(float(q[-1]), abs=1e-12)
+                   noise={k: v[:, -1:] for k, v in draws.items()})
+    assert MC_PAIRS[-1][1] > 5.0 and float(q5[0]) == pytest.approx(float(q[-1]), abs=1e-12)
 
 
 def test_true_dynamics_q_of_a_ball_that_never_moves():
@@ -424,7 +427,7 @@ TRUE_MU, TRUE_LS = [0.3, 2.0, 1.0], [0.03, 0.2, -1.2]
 
 
 def test_fit_recovers_a_known_model():
-    n = 4000
+    n = 10_000
     g = torch.Generator().manual_seed(15)
     x = 20.0 * torch.rand(n, generator=g, dtype=F64)
     a = 0.5 + 2.5 * torch.rand(n, generator=g, dtype=F64)
@@ -435,7 +438,8 @@ def test_fit_recovers_a_known_model():
     w = torch.full((n, 1), 1.0 / n, dtype=F64)
     model = RectifiedLinearGaussianModel()  # default budget: 2000 steps, patience 20
     res = model.fit(single_transitions(x, a, x_next), w)
-    # Measured: max parameter error 0.012 (intercept of mu), loss gap to BFGS 3e-7.
+    # Measured: max parameter error 0.016 (intercept of mu), 0.006 for log sigma; BFGS
+    # gains nothing (gap ~1e-16). The default Adam budget suffices (129 steps used).
     torch.testing.assert_close(model.V_mu, torch.tensor(TRUE_MU, dtype=F64), rtol=0, atol=0.05)
     torch.testing.assert_close(model.V_logsig, torch.tensor(TRUE_LS, dtype=F64), rtol=0, atol=0.05)
     xs, as_, ds = x.numpy(), a.numpy(), (x - x_next).numpy()
@@ -565,7 +569,7 @@ def test_collect_rewards_logps_and_sampled_actions(collected):
     assert float(eps.abs().max()) <= 1.0 + 1e-9
     sd_trunc = 0.3 * math.sqrt(1 - 2 * (1 / 0.3) * norm.pdf(1 / 0.3) / (2 * norm.cdf(1 / 0.3) - 1))
     assert abs(float(eps.mean())) < 4 * sd_trunc / math.sqrt(eps.numel())
-    assert abs(float(eps.std()) - sd_trunc) < 0.03
+    assert abs(float(eps.std()) - sd_trunc) < 4 * sd_trunc / math.sqrt(2 * eps.numel())  # measured 0.291 vs 0.298
 
 
 def test_collect_truncates_at_the_horizon():
@@ -583,14 +587,19 @@ def test_evaluate_return_common_random_numbers():
         v1 = D.evaluate_return(policy, torch.Generator().manual_seed(21))
         v2 = D.evaluate_return(policy, torch.Generator().manual_seed(21))
         assert v1 == v2
-    assert D.evaluate_return(pb, torch.Generator().manual_seed(22)) != D.evaluate_return(pb, torch.Generator().manual_seed(21))
+    v21 = D.evaluate_return(pb, torch.Generator().manual_seed(21))
+    assert D.evaluate_return(pb, torch.Generator().manual_seed(22)) != v21
+    # common random numbers across policies: a 1e-9 change of theta meets the same initial
+    # states and noise, so the value barely moves (independent draws: SE ~ 2 return units)
+    nearby = D.evaluate_return(pb.with_params(pb.theta + 1e-9), torch.Generator().manual_seed(21))
+    assert abs(nearby - v21) < 1e-6
     # discounting and the 20-step horizon, exactly: a ball that never moves
     assert D.evaluate_return(stuck_policy(), torch.Generator().manual_seed(0)) == pytest.approx(STUCK_RETURN, abs=1e-9)
 
 
 def test_evaluate_return_matches_a_plain_env_loop():
     """Reference: ``MinigolfEnv`` in gymnasium's ``TimeLimit(20)``, one episode at a time.
-    Measured: |diff| = 0.5 return units against 4 SE_diff = 4.4."""
+    Measured: |diff| = 0.46 return units against 4 SE_diff = 4.95."""
     pb = behaviour()
     n_eval = 10_000
     value = D.evaluate_return(pb, torch.Generator().manual_seed(23), {"eval_episodes": n_eval})
@@ -637,7 +646,7 @@ def runs(batch50):
 def test_short_run_improves_the_return(runs, algo):
     """Initial and final returns are independent 500-episode estimates (per-episode std of
     the behaviour policy's return ~45, so SE_diff <= ~2.9): a margin of 10 is > 3 SE.
-    Measured (seed 0): gamps -33.0 -> -12.2, ml -33.0 -> -12.0."""
+    Measured (seed 0): gamps -33.0 -> -11.9, ml -33.0 -> -12.0."""
     cfg, records, _ = runs[algo]
     assert cfg.policy_lr == 0.08 and tuple(cfg.policy_betas) == (0.0, 0.999) and cfg.q == 2.0
     assert cfg.extra["rollouts"] == 10 and cfg.extra["rollout_horizon"] == 20 and cfg.extra["eval_episodes"] == 500
