@@ -286,16 +286,22 @@ class Store:
     ) -> DatasetRow:
         """Insert the row, write the Parquet file atomically, record its sha256 -- in one
         transaction (a failure leaves neither row nor file)."""
-        data = self.dataset_bytes(batch)
+        row = DatasetRow(
+            env_id=env_id, role=role, n_trajectories=batch.n_trajectories, n_transitions=batch.n_transitions,
+            seed=seed, policy_seed=policy_seed, train_id=train_id, config=config or {},
+        )
+        short = env_id.split("/")[-1]
+        return self._insert_with_artifact(
+            row, self.dataset_bytes(batch),
+            lambda r: f"datasets/{r.id:06d}-{short}-n{batch.n_trajectories}-seed{seed}-{role}.parquet")
+
+    def _insert_with_artifact(self, row, data: bytes, path_of):
+        """Insert ``row``, write ``data`` atomically to ``path_of(row)`` (which may use the
+        new id) and record its sha256, in one transaction: a failure leaves neither."""
         with self.session() as s:
-            row = DatasetRow(
-                env_id=env_id, role=role, n_trajectories=batch.n_trajectories, n_transitions=batch.n_transitions,
-                seed=seed, policy_seed=policy_seed, train_id=train_id, config=config or {},
-            )
             s.add(row)
             s.flush()
-            short = env_id.split("/")[-1]
-            row.path = f"datasets/{row.id:06d}-{short}-n{batch.n_trajectories}-seed{seed}-{role}.parquet"
+            row.path = path_of(row)
             try:
                 row.sha256 = atomic_write_bytes(self.artifact_path(row.path), data)
                 s.flush()
@@ -368,22 +374,12 @@ class Store:
         self, *, dataset: DatasetRow, kind: str, weighting: str, q: float, state: dict[str, Any],
         fit_loss: float, fit_iterations: int, config: dict[str, Any] | None = None,
     ) -> ModelRow:
-        data = self.model_bytes(state)
-        with self.session() as s:
-            row = ModelRow(
-                dataset_id=dataset.id, env_id=dataset.env_id, kind=kind, weighting=weighting, q=q,
-                fit_loss=fit_loss, fit_iterations=fit_iterations, seed=dataset.seed, config=config or {},
-            )
-            s.add(row)
-            s.flush()
-            row.path = f"models/{row.id:06d}-{weighting}-dataset{dataset.id}.pt"
-            try:
-                row.sha256 = atomic_write_bytes(self.artifact_path(row.path), data)
-                s.flush()
-            except BaseException:
-                self.artifact_path(row.path).unlink(missing_ok=True)
-                raise
-        return row
+        row = ModelRow(
+            dataset_id=dataset.id, env_id=dataset.env_id, kind=kind, weighting=weighting, q=q,
+            fit_loss=fit_loss, fit_iterations=fit_iterations, seed=dataset.seed, config=config or {},
+        )
+        return self._insert_with_artifact(row, self.model_bytes(state),
+                                          lambda r: f"models/{r.id:06d}-{weighting}-dataset{dataset.id}.pt")
 
     def delete_model(self, model_id: int) -> None:
         """Remove a model with its evaluations and file."""

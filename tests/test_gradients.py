@@ -275,7 +275,7 @@ def test_ess_matches_loop(seed):
     val = gr.ess(f64(rho_ref))
     assert val.dim() == 0 and val.dtype == torch.float64
     close(val, ref_ess(rho_ref))
-    assert 1.0 - 1e-12 <= val.item() <= len(trajs) + 1e-12
+    assert val.item() >= 1.0 - 1e-12 and val.item() <= len(trajs) + 1e-12
 
 
 @pytest.mark.parametrize("gamma", [0.99, 0.7])

@@ -50,15 +50,6 @@ REF_WIDTH = 4.0
 STUCK_RETURN = -sum(GAMMA**t for t in range(HORIZON))  # -1 for 20 steps, discounted: -18.209...
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread (faster on the 2-core machines, and reproducible)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def ref_phi(x: float) -> list[float]:
     return [math.exp(-((x - c) ** 2) / (2 * REF_WIDTH**2)) for c in REF_CENTRES]
 
@@ -436,10 +427,10 @@ def test_fit_recovers_a_known_model():
     # eps = mu + sigma z with mu >= 2, sigma <= 1: almost always positive
     assert float(((x - x_next) > 0).double().mean()) > 0.97
     w = torch.full((n, 1), 1.0 / n, dtype=F64)
-    model = RectifiedLinearGaussianModel()  # default budget: 2000 steps, patience 20
+    model = RectifiedLinearGaussianModel()  # default settings
     res = model.fit(single_transitions(x, a, x_next), w)
-    # Measured: max parameter error 0.016 (intercept of mu), 0.006 for log sigma; BFGS
-    # gains nothing (gap ~1e-16). The default Adam budget suffices (129 steps used).
+    # Measured: max parameter error 0.016 (intercept of mu), 0.006 for log sigma (the data's
+    # own MLE: BFGS from the fit gains < 1e-15).
     torch.testing.assert_close(model.V_mu, torch.tensor(TRUE_MU, dtype=F64), rtol=0, atol=0.05)
     torch.testing.assert_close(model.V_logsig, torch.tensor(TRUE_LS, dtype=F64), rtol=0, atol=0.05)
     xs, as_, ds = x.numpy(), a.numpy(), (x - x_next).numpy()
@@ -497,8 +488,9 @@ def test_weights_pull_the_fit_to_the_weighted_regime(two_regimes):
 ])
 def test_weighted_fit_reaches_the_optimum(two_regimes, name):
     """The fit is the argmax of the weighted likelihood (Eq. 2): BFGS from the fitted
-    parameters cannot lower the weighted NLL by more than 1e-5 (measured gaps: uniform
-    8e-10, near 7e-10, far 5.8e-4)."""
+    parameters cannot lower the weighted NLL by more than 1e-5. Measured gaps: < 1e-15 with
+    the Adam + L-BFGS fit; the earlier Adam-only fit (patience 20) stopped after 21 steps at
+    its weighted-least-squares start on "far" (gap 5.8e-4, reported converged)."""
     x, a, d, near, weights, fits = two_regimes
     model, res = fits[name]
     w = (weights[name] / weights[name].sum()).numpy()
@@ -660,7 +652,9 @@ def test_every_gamps_fit_of_the_run_reaches_the_optimum(runs, batch50):
     """Eq. 2: the model of iteration k maximises the weighted likelihood at theta_k. The
     weights at theta_k are rebuilt from the checkpoints (theta_k is in checkpoint k-1, the
     model fitted at theta_k in checkpoint k); BFGS from the fitted parameters may not lower
-    the weighted NLL by more than 1e-4. Measured gaps: < 1e-5 at k = 0..8, 0.021 at k = 9."""
+    the weighted NLL by more than 1e-4. Measured gaps: < 2e-15 at every k with the Adam +
+    L-BFGS fit; the earlier Adam-only fit (patience 20) kept the previous model at k = 9
+    (gap 0.021)."""
     cfg, records, ckpts = runs["gamps"]
     m = batch50.mask_NT
     x, a = batch50.obs_NT[m][:, 0].numpy(), batch50.act_NT[m][:, 0].numpy()
