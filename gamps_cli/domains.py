@@ -28,6 +28,8 @@ class Domain(ABC):
     gamma: float
     horizon: int
     discrete: bool
+    default_n: int
+    """Dataset size of the paper's experiment on this env."""
 
     @abstractmethod
     def behaviour_policy(self, policy_seed: int) -> Policy:
@@ -62,6 +64,7 @@ class Domain(ABC):
 class GridworldDomain(Domain):
     name = "gridworld"
     env_id = envs.GRIDWORLD_ID
+    default_n = 1000
     gamma = gw.GAMMA
     horizon = gw.HORIZON
     discrete = True
@@ -147,6 +150,7 @@ class MinigolfDomain(Domain):
 
     name = "minigolf"
     env_id = envs.MINIGOLF_ID
+    default_n = 50
     gamma = 0.99
     horizon = 20
     discrete = False

@@ -414,10 +414,12 @@ class Store:
             return list(s.scalars(q))
 
     def find_model(self, dataset_id: int, weighting: str, q: float) -> ModelRow | None:
+        """The model of this dataset and weighting (and q: the ML weights do not depend on q)."""
+        query = sa.select(ModelRow).where(ModelRow.dataset_id == dataset_id, ModelRow.weighting == weighting)
+        if weighting != "ml":
+            query = query.where(ModelRow.q == q)
         with self.session() as s:
-            return s.scalars(
-                sa.select(ModelRow).where(ModelRow.dataset_id == dataset_id, ModelRow.weighting == weighting, ModelRow.q == q)
-            ).first()
+            return s.scalars(query.order_by(ModelRow.id)).first()
 
     # -- evaluations ----------------------------------------------------------
     def add_evaluation(self, *, model: ModelRow, validation_id: int | None, metrics: dict[str, float], config: dict[str, Any]) -> EvaluationRow:

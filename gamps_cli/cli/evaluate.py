@@ -28,6 +28,10 @@ def evaluate_gradient(
     Reads: models and datasets from the store. Writes: rows in the `evaluations` table.
     Prints: the evaluation ids and metrics.
 
+    On continuous envs (minigolf), without exact DP: training and held-out NLL, and the
+    cosine of the MVG with the model's Monte Carlo Q against the MVG with Monte Carlo Q
+    from the true dynamics (cosine_oracle_mc).
+
     Example: gamps evaluate-gradient
     """
     g = globals_of(ctx)
@@ -41,3 +45,9 @@ def evaluate_gradient(
     with progress("evaluate", len(models)) as bar:
         made = pipeline.evaluate_models(store, models, force=force, advance=lambda _: bar.advance(bar.task_ids[0]))
     emit_rows([m.as_dict() for m in made], fmt, title="evaluations")
+    if any(not m.env_id.endswith("TwoAreasGridworld-v0") for m in models):
+        from gamps_cli.cli.common import err
+
+        err.print("note: accuracy, Q MSE and cosine vs the exact gradient need exact DP (gridworld only); on "
+                  "continuous envs the metrics are train/held-out NLL and cosine_oracle_mc (MVG with the model's "
+                  "Monte Carlo Q vs with Monte Carlo Q from the true dynamics)", highlight=False)

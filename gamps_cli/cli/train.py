@@ -78,7 +78,14 @@ def train(
 
         from gamps_cli.domains import get_domain
 
-        exp = replace(exp, env=get_domain(env).env_id)
+        env_id = get_domain(env).env_id
+        if env_id != get_domain(exp.env).env_id:
+            # another env than the experiment's: its env-specific settings (learning rates,
+            # rollouts) do not apply; the env's SPEC defaults do.
+            keep = {k: v for k, v in exp.extra.items() if k in ("baseline", "min_ess_ratio")}
+            exp = replace(exp, env=env_id, extra=keep, sizes=(), n_trajectories=get_domain(env).default_n)
+        else:
+            exp = replace(exp, env=env_id)
     specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seed=seed, seeds=seeds,
                              overrides={"min_ess_ratio": min_ess_ratio, "baseline": baseline, "policy_lr": policy_lr, "q": q})
     if workers <= 0:
