@@ -26,9 +26,9 @@ app = typer.Typer(
 @app.callback()
 def _main(
     ctx: typer.Context,
-    db: Annotated[Optional[str], typer.Option("--db", envvar="GAMPS_DB", help="SQLAlchemy URL of the results database [default: sqlite:///HOME/gamps.db].")] = None,
-    home: Annotated[Optional[str], typer.Option("--home", envvar="GAMPS_HOME", help="Directory of the artifact files (datasets, models) [default: ./gamps-results].")] = None,
-    experiments: Annotated[Optional[str], typer.Option("--experiments", envvar="GAMPS_EXPERIMENTS", help="Path of experiments.toml [default: ./experiments.toml, else the packaged one].")] = None,
+    db: Annotated[Optional[str], typer.Option("--db", envvar="GAMPS_DB", help="SQLAlchemy URL of the results database (default: sqlite:///HOME/gamps.db).")] = None,
+    home: Annotated[Optional[str], typer.Option("--home", envvar="GAMPS_HOME", help="Directory of the artifact files (datasets, models) (default: ./gamps-results).")] = None,
+    experiments: Annotated[Optional[str], typer.Option("--experiments", envvar="GAMPS_EXPERIMENTS", help="Path of experiments.toml (default: ./experiments.toml, else the packaged one).")] = None,
 ) -> None:
     ctx.obj = Globals(db=db, home=home, experiments=experiments)
     _set_threads()

@@ -16,8 +16,8 @@ from gamps_cli.weighting import WEIGHTINGS, check_weighting, parse_q
 def fit_model(
     ctx: typer.Context,
     dataset_ids: Annotated[Optional[list[int]], typer.Argument(help="Training dataset ids (default: every training dataset without such a model).")] = None,
-    weighting: Annotated[Optional[str], typer.Option("--weighting", "-w", help=f"Model weighting: {' | '.join(WEIGHTINGS)} [default: gamps; with --experiment, each of its weightings].")] = None,
-    q: Annotated[Optional[str], typer.Option("--q", help="Order of the score norm in the GAMPS weights (number >= 1 or 'inf') [default: 2, or the experiment's].")] = None,
+    weighting: Annotated[Optional[str], typer.Option("--weighting", "-w", help=f"Model weighting: {' | '.join(WEIGHTINGS)} (default: gamps; with --experiment, each of its weightings).")] = None,
+    q: Annotated[Optional[str], typer.Option("--q", help="Order of the score norm in the GAMPS weights (number >= 1 or 'inf') (default: 2, or the experiment's).")] = None,
     env: Annotated[Optional[str], typer.Option("--env", help="Only datasets of this env (checked against explicit ids).")] = None,
     experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Fit every dataset of this experiment (its env, n, policy seed and runs).")] = None,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,

@@ -97,7 +97,7 @@ def _markdown(df) -> str:
 @handle_errors
 def curves_cmd(
     ctx: typer.Context,
-    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Experiment whose (config, seed) grid to draw [default: the file's default].")] = None,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Experiment whose (config, seed) grid to draw (default: the file's default).")] = None,
     out_dir: Annotated[str, typer.Option("--out", help="Directory for the PNG and CSV files.")] = "figures",
     algo: Annotated[Optional[str], typer.Option("--algo", "-a", help="Only this algorithm (as for `gamps train`).")] = None,
     n_trajectories: Annotated[Optional[int], typer.Option("--n-trajectories", "-n", help="Only this dataset size (as for `gamps train`).")] = None,
@@ -153,7 +153,7 @@ def curves_cmd(
 @handle_errors
 def weights_cmd(
     ctx: typer.Context,
-    dataset: Annotated[Optional[int], typer.Option("--dataset", help="Gridworld training dataset id [default: the first with N = --n].")] = None,
+    dataset: Annotated[Optional[int], typer.Option("--dataset", help="Gridworld training dataset id (default: the first with N = --n).")] = None,
     n: Annotated[int, typer.Option("--n", help="Dataset size when no id is given.")] = 1000,
     q: Annotated[str, typer.Option("--q", help="Score-norm order of the GAMPS weights.")] = "2",
     out_dir: Annotated[str, typer.Option("--out", help="Directory for the PNG and CSV files.")] = "figures",
