@@ -17,7 +17,8 @@ from rich.table import Table
 
 from gamps_cli.errors import GampsError
 
-out = Console(soft_wrap=True)
+# Off a terminal (pipes, files, CI logs) rich would cut tables to 80 columns.
+out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 200)
 err = Console(stderr=True, soft_wrap=True)
 
 
