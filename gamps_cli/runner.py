@@ -10,8 +10,7 @@ alike, so results are bit-identical whatever the number of workers.
 from __future__ import annotations
 
 import multiprocessing as mp
-import queue as queue_mod
-from concurrent.futures import ProcessPoolExecutor
+import signal
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
@@ -127,20 +126,33 @@ def _one_thread() -> Iterator[None]:
         torch.set_num_threads(n)
 
 
-def _worker_init() -> None:
+_QUEUE = None  # the worker's end of the parent's message queue (set by _worker_init)
+
+
+def _worker_init(q) -> None:
+    """Worker set-up: one torch thread; Ctrl-C is the parent's to handle (it terminates
+    the pool), so workers ignore SIGINT instead of printing tracebacks."""
+    global _QUEUE
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
+    _QUEUE = q
 
 
-def _work(cfg: TrainConfig, batch: TrajectoryBatch, seed: int, run_id: int, checkpoint: bytes | None, q) -> tuple[int, str, str]:
-    """Worker body: run the loop, sending every iteration to the parent."""
+def _work(cfg: TrainConfig, batch: TrajectoryBatch, seed: int, run_id: int, checkpoint: bytes | None) -> None:
+    """Worker body: run the loop, sending every iteration, then the outcome, to the parent
+    through one queue (so the parent sees them in order)."""
+    q = _QUEUE
+
     def emit(rec: IterationRecord, state: bytes) -> None:
-        q.put((run_id, rec, state))
+        q.put(("iteration", run_id, rec, state))
 
     try:
         reason = run_loop(cfg, batch, seed, emit, checkpoint)
-        return run_id, "finished", reason
+        q.put(("done", run_id, "finished", reason))
     except Diverged as e:
-        return run_id, "failed", str(e)
+        q.put(("done", run_id, "failed", str(e)))
+    except BaseException as e:  # a bug: report it to the parent, which raises it
+        q.put(("error", run_id, f"{type(e).__name__}: {e}", None))
 
 
 def execute(
@@ -184,31 +196,27 @@ def execute(
                     status, reason, False, finals.get(rid)) for rid, (status, reason) in results.items()]
 
 
+class WorkerError(RuntimeError):
+    """An unexpected exception in a worker process."""
+
+
 def _execute_pool(jobs, batches, workers, write, results, store) -> None:
     ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager:
-        q = manager.Queue()
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init) as pool:
-            futures = {pool.submit(_work, j.spec.cfg, batches[j.run_id], j.spec.seed, j.run_id, j.checkpoint, q): j.run_id
-                       for j in jobs}
-            pending = set(futures)
-            try:
-                while pending:
-                    try:
-                        write(*q.get(timeout=0.05))
-                        continue
-                    except queue_mod.Empty:
-                        pass
-                    for f in [f for f in pending if f.done()]:
-                        pending.discard(f)
-                        while True:  # drain what the finished worker sent before it returned
-                            try:
-                                write(*q.get_nowait())
-                            except queue_mod.Empty:
-                                break
-                        run_id, status, reason = f.result()
-                        results[run_id] = (status, reason)
-                        store.set_run_status(run_id, status, reason)
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
+    q = ctx.Queue()
+    pool = ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init, initargs=(q,))
+    try:
+        for j in jobs:
+            pool.apply_async(_work, (j.spec.cfg, batches[j.run_id], j.spec.seed, j.run_id, j.checkpoint))
+        pool.close()
+        while len(results) < len(jobs):
+            kind, run_id, a, b = q.get()
+            if kind == "iteration":
+                write(run_id, a, b)
+            elif kind == "done":
+                results[run_id] = (a, b)
+                store.set_run_status(run_id, a, b)
+            else:
+                raise WorkerError(f"run {run_id} crashed in its worker: {a}")
+        pool.join()
+    finally:
+        pool.terminate()
