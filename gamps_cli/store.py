@@ -423,7 +423,9 @@ class Store:
 
     # -- evaluations ----------------------------------------------------------
     def add_evaluation(self, *, model: ModelRow, validation_id: int | None, metrics: dict[str, float], config: dict[str, Any]) -> EvaluationRow:
+        """The model's evaluation; it replaces an earlier one of the same model (one per model)."""
         with self.session() as s:
+            s.execute(sa.delete(EvaluationRow).where(EvaluationRow.model_id == model.id))
             row = EvaluationRow(model_id=model.id, validation_id=validation_id, metrics=metrics, seed=model.seed, config=config)
             s.add(row)
         return row

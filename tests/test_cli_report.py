@@ -105,3 +105,31 @@ def test_every_command_documents_what_it_reads_writes_and_prints():
         assert r.exit_code == 0, path
         for word in ("Reads", "Writes", "Prints", "Example"):
             assert word in r.stdout, (path, word)
+
+
+def test_forced_reevaluation_replaces_instead_of_duplicating(tmp_path):
+    ok(invoke(tmp_path, "collect", "gridworld", "--n", 30, "--seeds", 2))
+    ok(invoke(tmp_path, "fit-model", "--weighting", "ml"))
+    ok(invoke(tmp_path, "evaluate-gradient"))
+    ok(invoke(tmp_path, "evaluate-gradient", "--force"))
+    evals = json.loads(ok(invoke(tmp_path, "ls", "evaluations", "--format", "json")).stdout)
+    assert sorted(e["model_id"] for e in evals) == [1, 2]  # one evaluation per model
+    table = json.loads(ok(invoke(tmp_path, "report", "table1", "--format", "json")).stdout)
+    assert {r["runs"] for r in table} == {2}
+
+
+@pytest.mark.parametrize("args, names", [
+    (["collect", "gridworld", "--n", "abc"], "--n"),
+    (["ls", "nothing"], "nothing"),
+])
+def test_console_entry_point_gives_one_line_usage_errors(tmp_path, args, names):
+    """`gamps` as installed (gamps_cli.cli:main): click's usage errors become one line."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "gamps_cli", "--home", str(tmp_path), *args],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and names in lines[0], r.stderr
+    assert "Traceback" not in r.stderr

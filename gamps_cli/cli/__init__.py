@@ -58,4 +58,25 @@ app.add_typer(_report.app, name="report")
 
 
 def main() -> None:
-    app()
+    """Console entry point: usage errors (a bad option value, a missing argument) become
+    one line on stderr, like the library's errors, instead of click's boxed usage text."""
+    import sys
+
+    from typer import exceptions as typer_exc
+    from typer._click import exceptions as click_exc
+
+    try:
+        rv = app(standalone_mode=False)
+    except click_exc.NoArgsIsHelpError:
+        sys.exit(2)  # the help has been shown
+    except click_exc.UsageError as e:
+        where = f"gamps {e.ctx.command_path.split(' ', 1)[1]}" if e.ctx and " " in e.ctx.command_path else "gamps"
+        sys.stderr.write(f"error: {e.format_message()} (see `{where} --help`)\n")
+        sys.exit(e.exit_code)
+    except click_exc.ClickException as e:
+        sys.stderr.write(f"error: {e.format_message()}\n")
+        sys.exit(e.exit_code)
+    except typer_exc.Abort:
+        sys.stderr.write("aborted\n")
+        sys.exit(1)
+    sys.exit(rv if isinstance(rv, int) else 0)
