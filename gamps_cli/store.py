@@ -39,7 +39,8 @@ import gamps_cli
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import CorruptArtifactError, NotFoundError, SchemaError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""Version of the tables; older stores are upgraded in place by :data:`MIGRATIONS`."""
 DEFAULT_HOME = "gamps-results"
 DB_FILENAME = "gamps.db"
 
@@ -156,7 +157,18 @@ class IterationRow(Base):
     ess: Mapped[float | None]
     fit_loss: Mapped[float | None]
     times: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON, default=dict)  # schema 2: further per-iteration metrics (bounds, ...)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+def _migrate_1_to_2(conn) -> None:
+    """Schema 2 adds ``iterations.metrics`` (JSON, per-iteration metrics such as the
+    Theorem 3.1 bound terms along a run)."""
+    conn.execute(sa.text("ALTER TABLE iterations ADD COLUMN metrics JSON"))
+
+
+MIGRATIONS = {1: _migrate_1_to_2}
+"""``MIGRATIONS[v]`` upgrades a store of schema ``v`` to ``v + 1`` (named, versioned, each in one transaction)."""
 
 
 def sha256_of(path: Path) -> str:
@@ -235,6 +247,9 @@ class Store:
             row = s.get(Meta, "schema_version")
         raw = row.value if row else None
         version = int(raw) if raw is not None and raw.isdigit() else raw
+        if isinstance(version, int) and version < SCHEMA_VERSION and all(v in MIGRATIONS for v in range(version, SCHEMA_VERSION)):
+            self._migrate(version)
+            version = SCHEMA_VERSION
         if version != SCHEMA_VERSION:
             raise SchemaError(
                 f"database {self.url!r} has schema version {version!r}, this gamps expects {SCHEMA_VERSION}: "
@@ -245,6 +260,13 @@ class Store:
                 f"database {self.url!r} lacks the tables {', '.join(sorted(ours - names))}: it is damaged; "
                 "restore it from a copy or start a new store (a new --db path)"
             )
+
+    def _migrate(self, version: int) -> None:
+        """Upgrade an older store step by step; each step and its version bump commit together."""
+        for v in range(version, SCHEMA_VERSION):
+            with self.engine.begin() as conn:
+                MIGRATIONS[v](conn)
+                conn.execute(sa.update(Meta.__table__).where(Meta.__table__.c.key == "schema_version").values(value=str(v + 1)))
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -479,10 +501,12 @@ class Store:
             s.execute(sa.delete(RunRow).where(RunRow.id == run_id))
 
     def record_iteration(self, run_id: int, *, k: int, ret: float, grad_norm: float | None, ess: float | None,
-                         fit_loss: float | None, times: dict[str, float], iterations_done: int, checkpoint: bytes) -> None:
+                         fit_loss: float | None, times: dict[str, float], iterations_done: int, checkpoint: bytes,
+                         metrics: dict[str, Any] | None = None) -> None:
         """The iteration's row and the run's checkpoint, in one transaction."""
         with self.session() as s:
-            s.merge(IterationRow(run_id=run_id, k=k, ret=ret, grad_norm=grad_norm, ess=ess, fit_loss=fit_loss, times=times))
+            s.merge(IterationRow(run_id=run_id, k=k, ret=ret, grad_norm=grad_norm, ess=ess, fit_loss=fit_loss, times=times,
+                                 metrics=metrics or {}))
             s.execute(sa.update(RunRow).where(RunRow.id == run_id)
                       .values(iterations_done=iterations_done, checkpoint=checkpoint, status="running"))
 
@@ -513,7 +537,7 @@ class Store:
                 rows.append({"run_id": run.id, "algo": run.algo, "env_id": run.env_id, "experiment": run.experiment,
                              "n_trajectories": run.config.get("n_trajectories"), "seed": run.seed, "status": run.status,
                              "k": it.k, "return": it.ret, "grad_norm": it.grad_norm, "ess": it.ess, "fit_loss": it.fit_loss,
-                             **{f"time_{k}": v for k, v in (it.times or {}).items()}})
+                             **{f"time_{k}": v for k, v in (it.times or {}).items()}, **(it.metrics or {})})
         return pd.DataFrame(rows)
 
 

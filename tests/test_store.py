@@ -484,3 +484,25 @@ def test_home_that_is_a_file_is_a_gamps_error(tmp_path):
     f.write_text("x")
     with pytest.raises(GampsError, match="afile"):
         Store(f"sqlite:///{tmp_path / 'g.db'}", f)
+
+
+def test_schema_1_store_is_migrated_in_place(tmp_path):
+    """A store made by schema 1 (no iterations.metrics) opens, is upgraded to the current
+    schema, keeps its rows, and takes per-iteration metrics afterwards."""
+    store = make_store(tmp_path)
+    run = store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={}, config_hash="h", experiment=None)
+    store.record_iteration(run.id, k=0, ret=-1.0, grad_norm=1.0, ess=2.0, fit_loss=None, times={}, iterations_done=1, checkpoint=b"x")
+    with store.engine.begin() as conn:  # make it a schema-1 store, as an older gamps wrote it
+        conn.execute(sa.text("ALTER TABLE iterations DROP COLUMN metrics"))
+        conn.execute(sa.text("UPDATE gamps_meta SET value = '1' WHERE key = 'schema_version'"))
+    store.engine.dispose()
+    cols = {r[1] for r in sqlite3.connect(tmp_path / "gamps.db").execute("PRAGMA table_info(iterations)")}
+    assert "metrics" not in cols
+    store = make_store(tmp_path)
+    with store.session() as s:
+        assert s.get(Meta, "schema_version").value == str(store_mod.SCHEMA_VERSION)
+    frame = store.iterations_frame([run.id])
+    assert frame["return"].tolist() == [-1.0]
+    store.record_iteration(run.id, k=1, ret=-0.5, grad_norm=1.0, ess=2.0, fit_loss=None, times={}, iterations_done=2,
+                           checkpoint=b"y", metrics={"bound_thm31": 3.5})
+    assert store.iterations_frame([run.id]).set_index("k").loc[1, "bound_thm31"] == 3.5
