@@ -1,0 +1,765 @@
+"""Expectations about stored results, checked against the data: `gamps check FILE.toml`.
+
+A check file is TOML written by hand. It lists expectations (``[[expect]]`` tables); each
+one selects rows of one data source of one experiment, computes a statistic and gives a
+verdict: ``holds``, ``fails``, ``inconclusive`` (the data cannot decide, e.g. a confidence
+interval straddling the threshold) or ``no data`` (a column the expectation names is
+absent, or no row matches). The engine here is pure: the data come from a loader
+callback ``load(source, experiment) -> DataFrame``; the CLI passes one that reads the
+store.
+
+File format
+===========
+
+Top level (all optional)::
+
+    title = "Regression"     # heading of the verdict table
+    experiment = "table1"    # default experiment of every [[expect]] (else: none, i.e. all
+                             # the source's rows, whatever experiment made them)
+    bootstrap = 2000         # bootstrap resamples of the "poi" rule (integer >= 1)
+    seed = 0                 # seed of the bootstrap: the same file gives the same verdicts
+
+Every ``[[expect]]`` has these keys:
+
+``id`` (required, unique string)
+    Names the expectation in the output and in error messages.
+``what`` (required string)
+    One line for the table (white space, newlines included, is collapsed to one space).
+``quote`` (optional string)
+    The paper's words the expectation checks (collapsed to one line likewise).
+``kind`` (required)
+    ``value``, ``order``, ``bound`` or ``fraction_best`` (below).
+``source`` (required)
+    ``evaluations`` (one row per model evaluation), ``runs`` (one row per finished
+    training run), ``iterations`` (one row per run and iteration ``k``) or ``weights`` (one
+    row per gridworld training dataset). The columns are those of
+    ``gamps_cli.report.sources``.
+``experiment`` (optional string)
+    Overrides the file's default experiment.
+``where`` (optional inline table)
+    Equality filters on the source's columns, all of which must hold:
+    ``where = { weighting = "gamps", n_trajectories = 10 }``; a list means any of its
+    values: ``where = { algo = ["ml", "gamps"] }``.
+``metric`` (required string)
+    The column the statistic is computed on. Its NaN values are dropped (and not counted
+    as units); infinite values are kept: ``min``/``max``/``mean``/``median`` of them are
+    ``inf``, orderings (``poi`` rule) rank them above/below every finite value, and the
+    Student-t CI of rule B uses the finite values only.
+
+The matching rows are the *units* (``n`` in the output): runs, model evaluations,
+iterations or datasets, whatever one row of the source is.
+
+kind = "value": a statistic against an expected number
+------------------------------------------------------
+``statistic``
+    ``mean`` (default), ``median``, ``iqm`` (interquartile mean), ``min``, ``max`` or
+    ``std`` (ddof = 1) over the units.
+``expected`` (required number)
+``tolerance`` (number >= 0)
+    Rule A: holds iff ``|statistic - expected| <= tolerance``, else fails (both value rules
+    allow 1e-12 relative slack for floating-point rounding).
+``ci`` (number >= 0)
+    Rule B, for the paper's "value ± CI" figures (SPEC §6): holds iff the measured 95%
+    Student-t CI of the mean overlaps ``[expected - ci, expected + ci]``, else fails;
+    inconclusive with fewer than 2 units. Only with ``statistic = "mean"``.
+
+Exactly one of ``tolerance`` and ``ci`` must be given. Example::
+
+    [[expect]]
+    id = "table1-gamps-cosine"
+    what = "GAMPS estimates the gradient direction exactly"
+    quote = "it is able to perfectly estimate the correct direction of the policy gradient"
+    kind = "value"
+    source = "evaluations"
+    where = { weighting = "gamps" }
+    metric = "cosine_oracle"
+    expected = 1.0
+    tolerance = 0.01
+
+kind = "order": one group of units better than others
+-----------------------------------------------------
+``by`` (required string)
+    The column that defines the groups, e.g. ``algo`` or ``weighting``.
+``better`` (required)
+    The value of ``by`` of the group expected to be better, e.g. ``"gamps"``.
+``than`` (required: a value or a list)
+    The other group(s); one verdict row per group (its id gets ``/<than>`` appended when
+    there are several).
+``direction``
+    ``higher`` (default: higher values of ``metric`` are better) or ``lower`` (e.g.
+    ``q_mse``, ``drop``, a bound).
+``rule``
+    ``poi`` (default): the probability of improvement ``P(better > than) + 0.5 P(=)`` over
+    the units of the two groups (rliable's definition; with ``direction = "lower"``,
+    ``P(better < than)``) and its 95% stratified bootstrap CI (``bootstrap`` resamples of
+    each group within itself): holds if the CI's lower end > 0.5, fails if its upper end
+    < 0.5, else inconclusive (also when a group has fewer than 2 units).
+    ``mean``: a plain comparison of the groups' means (for deterministic or single-unit
+    data): holds if ``better``'s mean is strictly better, else fails.
+
+Example::
+
+    [[expect]]
+    id = "figure2-best-n10"
+    what = "GAMPS's best iteration beats every other algorithm at N = 10"
+    kind = "order"
+    source = "runs"
+    experiment = "figure2"
+    where = { n_trajectories = 10 }
+    metric = "best_return"
+    by = "algo"
+    better = "gamps"
+    than = ["ml", "reinforce", "gpomdp"]
+
+kind = "bound": every unit on one side of a threshold
+-----------------------------------------------------
+``op`` (required)
+    ``>=``, ``>``, ``<=`` or ``<``.
+``value`` (required: a number, or the name of a column)
+    A number: holds iff ``statistic op value``. A column name: compared row by row,
+    ``metric op column`` must hold on every unit (rows where either is NaN are dropped);
+    ``statistic`` does not apply then.
+``statistic``
+    Default ``min`` for ``>=``/``>`` and ``max`` for ``<=``/``<``, so that every unit must
+    satisfy the bound; any statistic of ``value`` kind may be named instead.
+
+Examples::
+
+    [[expect]]
+    id = "ess"
+    what = "the importance weights never degenerate"
+    kind = "bound"
+    source = "iterations"
+    metric = "ess_ratio"
+    op = ">="
+    value = 0.1
+
+    [[expect]]
+    id = "thm31"
+    what = "Theorem 3.1 bounds the gradient error"
+    kind = "bound"
+    source = "evaluations"
+    metric = "bound_thm31"
+    op = ">="
+    value = "grad_error"
+
+kind = "fraction_best": how often one learning curve is on top (SPEC §6 claim 3b)
+---------------------------------------------------------------------------------
+``by``, ``better`` (required), ``than`` (optional: default every other group present),
+``direction`` (``higher`` default or ``lower``): as for ``order``.
+``from_k`` (integer >= 0, default 0)
+    First iteration counted (the source needs a column ``k``).
+``min_fraction`` (required number in [0, 1])
+    At each iteration ``k >= from_k`` the mean of ``metric`` over the units of each group
+    is computed; ``better`` is best at ``k`` iff its mean is strictly better than every
+    other group's mean there (a tie is not best; a ``k`` where ``better`` has no data is
+    not best). Holds iff the fraction of those iterations at which it is best is
+    ``>= min_fraction``; ``n`` is the number of iterations.
+
+Example::
+
+    [[expect]]
+    id = "figure2-on-top-n10"
+    what = "the GAMPS curve is consistently above the others (N = 10)"
+    kind = "fraction_best"
+    source = "iterations"
+    experiment = "figure2"
+    where = { n_trajectories = 10 }
+    metric = "return"
+    by = "algo"
+    better = "gamps"
+    from_k = 1
+    min_fraction = 0.9
+
+Errors in the file (bad TOML, not UTF-8, unknown or missing keys, wrong types, unknown
+kind/source/op/statistic/rule/direction, duplicate ids) raise ``ConfigError`` with one
+line naming the file, the expectation (its index and id) and the key.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+import os
+import tomllib
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Sequence
+
+from gamps_cli.errors import ConfigError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+KINDS = ("value", "order", "bound", "fraction_best")
+"""The kinds of expectation."""
+SOURCES = ("evaluations", "runs", "iterations", "weights")
+"""The data sources an expectation may select from (`gamps_cli.report.sources`)."""
+STATISTICS = ("mean", "median", "iqm", "min", "max", "std")
+"""Statistics over units."""
+OPS = {">=": operator.ge, ">": operator.gt, "<=": operator.le, "<": operator.lt}
+"""Comparison operators of a bound."""
+RULES = ("poi", "mean")
+"""Decision rules of an ordering."""
+DIRECTIONS = ("higher", "lower")
+"""Which values of the metric are better."""
+VERDICTS = ("holds", "fails", "inconclusive", "no data")
+"""The possible verdicts."""
+
+Scalar = str | int | float | bool
+Loader = Callable[[str, "str | None"], "pd.DataFrame"]
+"""``load(source, experiment name or None) -> DataFrame`` of the source's rows."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Expectation:
+    """One parsed ``[[expect]]`` table (see the module docstring for the meaning of each key)."""
+
+    id: str
+    """Unique name."""
+    what: str
+    """One line saying what is expected."""
+    kind: str
+    """``value``, ``order``, ``bound`` or ``fraction_best``."""
+    source: str
+    """``evaluations``, ``runs``, ``iterations`` or ``weights``."""
+    metric: str
+    """Column the statistic is computed on."""
+    quote: str | None = None
+    """The paper's words, if given."""
+    experiment: str | None = None
+    """Experiment whose rows are loaded (the file's default already applied); None: all rows."""
+    where: tuple[tuple[str, tuple[Scalar, ...]], ...] = ()
+    """Equality filters: (column, accepted values) pairs, all of which must hold."""
+    statistic: str | None = None
+    """Statistic over units (value, bound with a numeric threshold); None: the kind's default."""
+    expected: float | None = None
+    """value: the expected number."""
+    tolerance: float | None = None
+    """value, rule A: allowed absolute deviation."""
+    ci: float | None = None
+    """value, rule B: half-width of the expected value's CI."""
+    by: str | None = None
+    """order, fraction_best: the column that defines the groups."""
+    better: Scalar | None = None
+    """order, fraction_best: the group expected to be better."""
+    than: tuple[Scalar, ...] = ()
+    """order, fraction_best: the groups compared with ``better`` (fraction_best: empty = all others)."""
+    direction: str = "higher"
+    """order, fraction_best: ``higher`` or ``lower`` values are better."""
+    rule: str = "poi"
+    """order: ``poi`` (probability of improvement with a bootstrap CI) or ``mean``."""
+    op: str | None = None
+    """bound: ``>=``, ``>``, ``<=`` or ``<``."""
+    value: float | str | None = None
+    """bound: the threshold, a number or a column name."""
+    from_k: int = 0
+    """fraction_best: first iteration counted."""
+    min_fraction: float | None = None
+    """fraction_best: the fraction of iterations at which ``better`` must be best."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class CheckFile:
+    """A parsed check file."""
+
+    title: str = ""
+    """Heading of the verdict table (may be empty)."""
+    expectations: tuple[Expectation, ...] = ()
+    """The expectations, in file order."""
+    bootstrap: int = 2000
+    """Bootstrap resamples of the ``poi`` rule."""
+    seed: int = 0
+    """Seed of the bootstrap."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Verdict:
+    """The outcome of one expectation (or of one pair of an ``order``)."""
+
+    id: str
+    """The expectation's id (``id/<than>`` for one pair of a multi-group order)."""
+    what: str
+    """What is expected, in words."""
+    quote: str | None
+    """The paper's words, if given."""
+    kind: str
+    """The expectation's kind."""
+    experiment: str | None
+    """The experiment whose data were used (None: all rows of the source)."""
+    expected: str
+    """What was expected, formatted."""
+    measured: str
+    """What was measured, formatted (for ``no data``: why there is none)."""
+    verdict: str
+    """``holds``, ``fails``, ``inconclusive`` or ``no data``."""
+    rule: str
+    """The rule that decided the verdict, in words."""
+    n: int
+    """Number of units (rows) the verdict is computed on (fraction_best: iterations)."""
+
+
+# --- parsing --------------------------------------------------------------------------
+
+_COMMON = ("id", "what", "quote", "kind", "source", "experiment", "where", "metric")
+_KIND_KEYS = {
+    "value": ("statistic", "expected", "tolerance", "ci"),
+    "order": ("by", "better", "than", "direction", "rule"),
+    "bound": ("op", "value", "statistic"),
+    "fraction_best": ("by", "better", "than", "direction", "from_k", "min_fraction"),
+}
+_REQUIRED = {
+    "value": ("expected",),
+    "order": ("by", "better", "than"),
+    "bound": ("op", "value"),
+    "fraction_best": ("by", "better", "min_fraction"),
+}
+_TOP = ("title", "experiment", "bootstrap", "seed", "expect")
+
+
+def _one_line(s: str) -> str:
+    return " ".join(s.split())
+
+
+class _Ctx:
+    """Error messages naming the file and the expectation."""
+
+    def __init__(self, path: str, where: str = "") -> None:
+        self.path, self.where = path, where
+
+    def fail(self, msg: str) -> ConfigError:
+        return ConfigError(_one_line(f"{self.path}: {self.where}{msg}"))
+
+
+def _is_scalar(v: Any) -> bool:
+    return isinstance(v, (str, int, float, bool))
+
+
+def _get(t: dict, key: str, types: tuple[type, ...], what: str, c: _Ctx, default: Any = None) -> Any:
+    if key not in t:
+        return default
+    v = t[key]
+    ok = isinstance(v, types) and not (isinstance(v, bool) and bool not in types)
+    if not ok:
+        raise c.fail(f"key {key!r} must be {what}, got {v!r}")
+    return v
+
+
+def _choice(t: dict, key: str, choices: Sequence[str], c: _Ctx, default: str | None = None) -> str | None:
+    v = _get(t, key, (str,), "a string", c, default)
+    if v is not None and v not in choices:
+        raise c.fail(f"key {key!r} = {v!r} is unknown: use one of {', '.join(choices)}")
+    return v
+
+
+def _number(t: dict, key: str, c: _Ctx, *, lo: float | None = None, hi: float | None = None) -> float | None:
+    v = _get(t, key, (int, float), "a number", c)
+    if v is None:
+        return None
+    v = float(v)
+    if math.isnan(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+        bounds = (f" in [{lo:g}, {hi:g}]" if lo is not None and hi is not None
+                  else f" >= {lo:g}" if lo is not None else " (not nan)")
+        raise c.fail(f"key {key!r} must be a number{bounds}, got {v!r}")
+    return v
+
+
+def _where(t: dict, c: _Ctx) -> tuple[tuple[str, tuple[Scalar, ...]], ...]:
+    w = _get(t, "where", (dict,), "an inline table of column = value(s)", c, {})
+    out = []
+    for col, v in w.items():
+        vals = tuple(v) if isinstance(v, list) else (v,)
+        if not vals or not all(_is_scalar(x) for x in vals):
+            raise c.fail(f"key 'where.{col}' must be a value or a non-empty list of values, got {v!r}")
+        out.append((col, vals))
+    return tuple(out)
+
+
+def _parse_expect(t: Any, index: int, default_exp: str | None, path: str) -> Expectation:
+    c = _Ctx(path, f"[[expect]] #{index}: ")
+    if not isinstance(t, dict):
+        raise c.fail("must be a table of keys")
+    eid = _get(t, "id", (str,), "a string", c)
+    if eid is None or not eid.strip():
+        raise c.fail("missing key 'id' (a unique name)")
+    c.where = f"[[expect]] #{index} (id {eid!r}): "
+    kind = _choice(t, "kind", KINDS, c)
+    if kind is None:
+        raise c.fail(f"missing key 'kind' ({', '.join(KINDS)})")
+    allowed = _COMMON + _KIND_KEYS[kind]
+    for key in t:
+        if key not in allowed:
+            raise c.fail(f"unknown key {key!r} for kind {kind!r} (valid: {', '.join(allowed)})")
+    for key in ("what", "source", "metric", *_REQUIRED[kind]):
+        if key not in t:
+            raise c.fail(f"missing key {key!r} (required for kind {kind!r})")
+    what = _one_line(_get(t, "what", (str,), "a string", c))
+    if not what:
+        raise c.fail("key 'what' must not be empty")
+    quote = _get(t, "quote", (str,), "a string", c)
+    kw: dict[str, Any] = {
+        "id": eid, "what": what, "kind": kind,
+        "quote": _one_line(quote) if quote is not None else None,
+        "source": _choice(t, "source", SOURCES, c),
+        "experiment": _get(t, "experiment", (str,), "a string", c, default_exp),
+        "where": _where(t, c),
+        "metric": _get(t, "metric", (str,), "a string (a column name)", c),
+    }
+    if kind in ("value", "bound"):
+        kw["statistic"] = _choice(t, "statistic", STATISTICS, c)
+    if kind == "value":
+        kw["expected"] = _number(t, "expected", c)
+        kw["tolerance"] = _number(t, "tolerance", c, lo=0.0)
+        kw["ci"] = _number(t, "ci", c, lo=0.0)
+        if (kw["tolerance"] is None) == (kw["ci"] is None):
+            raise c.fail("give exactly one of key 'tolerance' (|statistic - expected| <= tolerance) and key 'ci' (CI overlap)")
+        if kw["ci"] is not None and kw["statistic"] not in (None, "mean"):
+            raise c.fail(f"key 'statistic' = {kw['statistic']!r} does not go with key 'ci' (the CI is the mean's): drop one")
+    if kind in ("order", "fraction_best"):
+        kw["by"] = _get(t, "by", (str,), "a string (a column name)", c)
+        better = t["better"]
+        if not _is_scalar(better):
+            raise c.fail(f"key 'better' must be a value of column {kw['by']!r}, got {better!r}")
+        kw["better"] = better
+        than = t.get("than", [])
+        than = tuple(than) if isinstance(than, list) else (than,)
+        if not all(_is_scalar(x) for x in than) or (kind == "order" and not than):
+            raise c.fail(f"key 'than' must be a value or a non-empty list of values of column {kw['by']!r}, got {t.get('than')!r}")
+        if better in than:
+            raise c.fail(f"key 'than' contains the 'better' group {better!r}: remove it")
+        kw["than"] = than
+        kw["direction"] = _choice(t, "direction", DIRECTIONS, c, "higher")
+    if kind == "order":
+        kw["rule"] = _choice(t, "rule", RULES, c, "poi")
+    if kind == "bound":
+        kw["op"] = _choice(t, "op", tuple(OPS), c)
+        v = t["value"]
+        if isinstance(v, bool) or not isinstance(v, (int, float, str)) or (isinstance(v, float) and math.isnan(v)):
+            raise c.fail(f"key 'value' must be a number or a column name, got {v!r}")
+        kw["value"] = v if isinstance(v, str) else float(v)
+        if isinstance(v, str) and kw["statistic"] is not None:
+            raise c.fail("key 'statistic' does not apply when key 'value' names a column (compared row by row): drop it")
+    if kind == "fraction_best":
+        from_k = _get(t, "from_k", (int,), "an integer >= 0", c, 0)
+        if from_k < 0:
+            raise c.fail(f"key 'from_k' must be an integer >= 0, got {from_k!r}")
+        kw["from_k"] = from_k
+        kw["min_fraction"] = _number(t, "min_fraction", c, lo=0.0, hi=1.0)
+    return Expectation(**kw)
+
+
+def parse_check_text(text: str, path: str = "<check file>") -> CheckFile:
+    """A check file from its TOML text (``path`` names it in error messages)."""
+    c = _Ctx(path)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise c.fail(f"is not valid TOML ({e}): fix the file") from None
+    for key in raw:
+        if key not in _TOP:
+            hint = " (expectations are [[expect]] tables)" if isinstance(raw[key], (dict, list)) else ""
+            raise c.fail(f"unknown top-level key {key!r}{hint} (valid: {', '.join(_TOP)})")
+    title = _one_line(_get(raw, "title", (str,), "a string", c, ""))
+    default_exp = _get(raw, "experiment", (str,), "a string (an experiment name)", c)
+    n_boot = _get(raw, "bootstrap", (int,), "an integer >= 1", c, 2000)
+    if n_boot < 1:
+        raise c.fail(f"key 'bootstrap' must be an integer >= 1, got {n_boot!r}")
+    seed = _get(raw, "seed", (int,), "an integer", c, 0)
+    items = raw.get("expect", [])
+    if not isinstance(items, list):
+        raise c.fail("key 'expect' must be an array of tables: write each expectation as [[expect]]")
+    exps: list[Expectation] = []
+    seen: set[str] = set()
+    for i, t in enumerate(items, start=1):
+        e = _parse_expect(t, i, default_exp, path)
+        if e.id in seen:
+            raise c.fail(f"[[expect]] #{i}: key 'id' = {e.id!r} is used twice: ids must be unique")
+        seen.add(e.id)
+        exps.append(e)
+    return CheckFile(title=title, expectations=tuple(exps), bootstrap=n_boot, seed=seed)
+
+
+def load_check_file(path: str | os.PathLike) -> CheckFile:
+    """Parse a check file (format: the module docstring); ``ConfigError`` on any problem."""
+    p = os.fspath(path)
+    try:
+        data = open(p, "rb").read()
+    except OSError as e:
+        raise ConfigError(f"cannot read check file {p}: {e.strerror}: give the path of a TOML file") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {e.start}): save the file as UTF-8") from None
+    return parse_check_text(text, p)
+
+
+# --- evaluation -----------------------------------------------------------------------
+
+
+def _g(v: float) -> str:
+    """A number for the table: 4 significant digits, ``inf``/``nan`` spelled out."""
+    if isinstance(v, float) and math.isnan(v):
+        return "nan"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return f"{v:.4g}"
+
+
+def _describe_where(where) -> str:
+    parts = [f"{c} = {v[0]!r}" if len(v) == 1 else f"{c} in {list(v)!r}" for c, v in where]
+    return ", ".join(parts) if parts else "(all rows)"
+
+
+@dataclass
+class _Selection:
+    """Rows of a source selected by an expectation, or why there are none."""
+
+    rows: Any = None
+    reason: str | None = None
+
+
+def _select(df: "pd.DataFrame", e: Expectation, columns: Sequence[str]) -> _Selection:
+    import pandas as pd
+
+    needed = [c for c, _ in e.where] + list(columns)
+    missing = [c for c in dict.fromkeys(needed) if c not in df.columns]
+    exp = f" of experiment {e.experiment!r}" if e.experiment else ""
+    if missing:
+        have = ", ".join(map(str, df.columns[:30])) + (", …" if len(df.columns) > 30 else "")
+        return _Selection(reason=f"no column {', '.join(map(repr, missing))} in {e.source}{exp} (have: {have or 'nothing'})")
+    mask = pd.Series(True, index=df.index)
+    for col, vals in e.where:
+        mask &= df[col].isin(list(vals))
+    rows = df[mask]
+    if rows.empty:
+        return _Selection(reason=f"no rows of {e.source}{exp} match {_describe_where(e.where)} (of {len(df)} rows)")
+    return _Selection(rows=rows)
+
+
+def _numeric(s: "pd.Series"):
+    """A column as float64 with NaN for missing or non-numeric entries (NaN rows are dropped later)."""
+    import numpy as np
+    import pandas as pd
+
+    return pd.to_numeric(s, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+
+
+def _stat(x, name: str) -> float:
+    """A statistic over units, infinities kept (`gamps_cli.report.stats` drops them)."""
+    import numpy as np
+
+    if name == "iqm":
+        from scipy import stats
+
+        return float(stats.trim_mean(x, 0.25))  # = stats.iqm on finite values
+    if name == "std":
+        return float(np.std(x, ddof=1)) if len(x) >= 2 else math.nan
+    return float({"mean": np.mean, "median": np.median, "min": np.min, "max": np.max}[name](x))
+
+
+def _no_data(e: Expectation, reason: str, rule: str, expected: str, **over) -> Verdict:
+    return _verdict(e, expected=expected, measured=reason, verdict="no data", rule=rule, n=0, **over)
+
+
+def _verdict(e: Expectation, **kw) -> Verdict:
+    base = {"id": e.id, "what": e.what, "quote": e.quote, "kind": e.kind, "experiment": e.experiment}
+    base.update(kw)
+    return Verdict(**base)
+
+
+def _metric_values(rows: "pd.DataFrame", metric: str):
+    import numpy as np
+
+    x = _numeric(rows[metric])
+    return x[~np.isnan(x)]
+
+
+def _units(e: Expectation, df: "pd.DataFrame", rule: str, expected: str):
+    """``(values, None)``: the non-NaN metric values of the selected rows; or
+    ``(None, verdict)``: the "no data" verdict saying why there are none."""
+    sel = _select(df, e, [e.metric])
+    if sel.reason:
+        return None, _no_data(e, sel.reason, rule, expected)
+    x = _metric_values(sel.rows, e.metric)
+    if len(x) == 0:
+        return None, _no_data(e, f"{e.metric} is NaN on all {len(sel.rows)} matching rows", rule, expected)
+    return x, None
+
+
+def _eval_value(e: Expectation, df: "pd.DataFrame", check: CheckFile) -> list[Verdict]:
+    from gamps_cli.report.stats import mean_ci
+
+    statistic = e.statistic or "mean"
+    if e.tolerance is not None:
+        expected = f"{_g(e.expected)} ± {_g(e.tolerance)}"
+        rule = f"|{statistic} - {_g(e.expected)}| <= {_g(e.tolerance)}"
+    else:
+        expected = f"{_g(e.expected)} ± {_g(e.ci)} (paper)"
+        rule = (f"the 95% Student-t CI of the mean overlaps {_g(e.expected)} ± {_g(e.ci)}; "
+                "inconclusive with fewer than 2 units")
+    x, none = _units(e, df, rule, expected)
+    if none:
+        return [none]
+    if e.tolerance is not None:
+        s = _stat(x, statistic)
+        ok = abs(s - e.expected) <= e.tolerance + _rounding(s, e.expected)
+        return [_verdict(e, expected=expected, measured=f"{_g(s)} ({statistic} of {len(x)})",
+                         verdict="holds" if ok else "fails", rule=rule, n=len(x))]
+    m, h, n = mean_ci(x)
+    if n < 2:
+        return [_verdict(e, expected=expected, measured=f"{_g(m)} ({n} finite unit{'s' if n != 1 else ''}: no CI)",
+                         verdict="inconclusive", rule=rule, n=len(x))]
+    ok = abs(m - e.expected) <= h + e.ci + _rounding(m, e.expected)
+    return [_verdict(e, expected=expected, measured=f"{_g(m)} ± {_g(h)} (95% t CI, n = {n})",
+                     verdict="holds" if ok else "fails", rule=rule, n=len(x))]
+
+
+def _rounding(*vals: float) -> float:
+    """Slack for floating-point rounding at the edge of a tolerance (0.99 vs 1 ± 0.01)."""
+    return 1e-12 * max(1.0, *(abs(v) for v in vals if math.isfinite(v)))
+
+
+def _ranks(x, y):
+    """Both samples mapped to their dense ranks in x ∪ y: the same orderings and ties,
+    and finite (infinite values outrank every finite one)."""
+    import numpy as np
+    from scipy import stats
+
+    r = stats.rankdata(np.concatenate([x, y]), method="dense")
+    return r[: len(x)], r[len(x):]
+
+
+def _eval_order(e: Expectation, df: "pd.DataFrame", check: CheckFile) -> list[Verdict]:
+    from gamps_cli.report.stats import poi_ci
+
+    sign = 1.0 if e.direction == "higher" else -1.0
+    gt = ">" if e.direction == "higher" else "<"
+    sel = _select(df, e, [e.metric, e.by])
+    out = []
+    for other in e.than:
+        over = {"id": f"{e.id}/{other}", "what": f"{e.what} (vs {other})"} if len(e.than) > 1 else {}
+        if e.rule == "poi":
+            expected = f"P({e.better} {gt} {other}) > 0.5"
+            r = (f"P({e.better} {gt} {other}) over units with a 95% stratified bootstrap CI ({check.bootstrap} "
+                 "resamples): holds if its lower end > 0.5, fails if its upper end < 0.5, else inconclusive")
+        else:
+            expected = f"mean({e.better}) {gt} mean({other})"
+            r = f"{expected}, strictly"
+        if sel.reason:
+            out.append(_no_data(e, sel.reason, r, expected, **over))
+            continue
+        groups = {}
+        for g in (e.better, other):
+            groups[g] = _metric_values(sel.rows[sel.rows[e.by] == g], e.metric)
+        empty = [g for g, v in groups.items() if len(v) == 0]
+        if empty:
+            reason = "; ".join(f"no rows with {e.by} = {g!r} and a {e.metric}" for g in empty)
+            out.append(_no_data(e, reason, r, expected, **over))
+            continue
+        x, y = groups[e.better], groups[other]
+        n = len(x) + len(y)
+        if e.rule == "mean":
+            mx, my = float(x.mean()), float(y.mean())
+            ok = sign * mx > sign * my
+            out.append(_verdict(e, expected=expected, measured=f"{_g(mx)} vs {_g(my)} (n = {len(x)} vs {len(y)})",
+                                verdict="holds" if ok else "fails", rule=r, n=n, **over))
+            continue
+        rx, ry = _ranks(sign * x, sign * y)
+        p, lo, hi = poi_ci(rx, ry, n_boot=check.bootstrap, seed=check.seed)
+        if math.isnan(lo):
+            verdict, ci = "inconclusive", f"(no CI: n = {len(x)} vs {len(y)}, 2 each needed)"
+        else:
+            verdict = "holds" if lo > 0.5 else "fails" if hi < 0.5 else "inconclusive"
+            ci = f"[{lo:.3f}, {hi:.3f}] (n = {len(x)} vs {len(y)})"
+        out.append(_verdict(e, expected=expected, measured=f"P = {p:.3f} {ci}", verdict=verdict, rule=r, n=n, **over))
+    return out
+
+
+def _eval_bound(e: Expectation, df: "pd.DataFrame", check: CheckFile) -> list[Verdict]:
+    import numpy as np
+
+    cmp = OPS[e.op]
+    if isinstance(e.value, str):
+        expected = f"{e.metric} {e.op} {e.value} on every unit"
+        rule = f"{e.metric} {e.op} {e.value} row by row, on every unit with both values"
+        sel = _select(df, e, [e.metric, e.value])
+        if sel.reason:
+            return [_no_data(e, sel.reason, rule, expected)]
+        a, b = _numeric(sel.rows[e.metric]), _numeric(sel.rows[e.value])
+        keep = ~(np.isnan(a) | np.isnan(b))
+        a, b = a[keep], b[keep]
+        if len(a) == 0:
+            return [_no_data(e, f"{e.metric} or {e.value} is NaN on all {len(sel.rows)} matching rows", rule, expected)]
+        ok = cmp(a, b)
+        bad = np.flatnonzero(~ok)
+        measured = f"{int(ok.sum())} of {len(a)} units"
+        if len(bad):
+            # the worst violation: the largest distance on the wrong side
+            i = bad[np.argmax(np.abs(a[bad] - b[bad]))] if np.isfinite(a[bad] - b[bad]).all() else bad[0]
+            measured += f"; e.g. {e.metric} = {_g(float(a[i]))}, {e.value} = {_g(float(b[i]))}"
+        return [_verdict(e, expected=expected, measured=measured, verdict="holds" if len(bad) == 0 else "fails",
+                         rule=rule, n=len(a))]
+    statistic = e.statistic or ("min" if e.op in (">=", ">") else "max")
+    expected = f"{statistic} {e.op} {_g(e.value)}"
+    rule = f"{statistic} of {e.metric} over the units {e.op} {_g(e.value)}"
+    x, none = _units(e, df, rule, expected)
+    if none:
+        return [none]
+    s = _stat(x, statistic)
+    ok = (not math.isnan(s)) and bool(cmp(s, e.value))
+    return [_verdict(e, expected=expected, measured=f"{_g(s)} ({statistic} of {len(x)})",
+                     verdict="holds" if ok else "fails", rule=rule, n=len(x))]
+
+
+def _eval_fraction_best(e: Expectation, df: "pd.DataFrame", check: CheckFile) -> list[Verdict]:
+    import numpy as np
+    import pandas as pd
+
+    gt = "highest" if e.direction == "higher" else "lowest"
+    others = "the other groups" if not e.than else ", ".join(map(str, e.than))
+    expected = f">= {_g(e.min_fraction)} of iterations k >= {e.from_k}"
+    rule = (f"fraction of iterations k >= {e.from_k} at which {e.better}'s mean {e.metric} over units is "
+            f"strictly the {gt} (vs {others}); holds iff >= {_g(e.min_fraction)}")
+    sel = _select(df, e, [e.metric, e.by, "k"])
+    if sel.reason:
+        return [_no_data(e, sel.reason, rule, expected)]
+    rows = sel.rows[pd.to_numeric(sel.rows["k"], errors="coerce") >= e.from_k]
+    if e.than:
+        rows = rows[rows[e.by].isin([e.better, *e.than])]
+    frame = pd.DataFrame({"k": rows["k"].to_numpy(), "g": rows[e.by].to_numpy(), "v": _numeric(rows[e.metric])})
+    frame = frame[~np.isnan(frame["v"])]
+    if frame.empty:
+        return [_no_data(e, f"no rows with k >= {e.from_k} and a {e.metric}", rule, expected)]
+    if not (frame["g"] == e.better).any():
+        return [_no_data(e, f"no rows with {e.by} = {e.better!r} and k >= {e.from_k}", rule, expected)]
+    means = frame.groupby(["k", "g"])["v"].mean().unstack("g")  # [k, group]
+    sign = 1.0 if e.direction == "higher" else -1.0
+    mine = sign * means[e.better]
+    rest = sign * means.drop(columns=[e.better])
+    # best at k: its mean is there and strictly above every other group's mean present at k
+    best = mine.notna() & (rest.lt(mine, axis=0) | rest.isna()).all(axis=1)
+    n_k = len(means)
+    frac = float(best.sum()) / n_k
+    ok = frac >= e.min_fraction
+    return [_verdict(e, expected=expected, measured=f"{frac:.3f} ({int(best.sum())} of {n_k} iterations)",
+                     verdict="holds" if ok else "fails", rule=rule, n=n_k)]
+
+
+_EVAL = {"value": _eval_value, "order": _eval_order, "bound": _eval_bound, "fraction_best": _eval_fraction_best}
+
+
+def evaluate(check: CheckFile, load: Loader) -> list[Verdict]:
+    """The verdicts of every expectation of ``check``, in file order (an ``order`` gives one
+    per compared group). ``load(source, experiment)`` is called once per distinct pair."""
+    frames: dict[tuple[str, str | None], Any] = {}
+    out: list[Verdict] = []
+    for e in check.expectations:
+        key = (e.source, e.experiment)
+        if key not in frames:
+            frames[key] = load(*key)
+        out.extend(_EVAL[e.kind](e, frames[key], check))
+    return out
+
+
+def exit_code(verdicts: Sequence[Verdict]) -> int:
+    """0 when nothing fails and every expectation had data (inconclusive ones allowed), else 1."""
+    return 1 if any(v.verdict in ("fails", "no data") for v in verdicts) else 0
