@@ -49,8 +49,18 @@ class Domain(ABC):
         """``Q^{pi, p_hat}(s[i,t], a[i,t])`` for every transition of ``batch``, ``[N, T]``."""
 
     @abstractmethod
+    def v_values(self, policy: Policy, model: TransitionModel, batch: TrajectoryBatch,
+                 generator: torch.Generator) -> torch.Tensor:
+        """``V^{pi, p_hat}(s[i,t])`` for every transition of ``batch``, ``[N, T]`` (the MVG's
+        state-value baseline, SPEC §1)."""
+
+    @abstractmethod
     def evaluate_return(self, policy: Policy, generator: torch.Generator) -> float:
         """Discounted return of ``policy`` on the real env (exact where possible)."""
+
+    def model_settings(self, settings: dict | None = None) -> dict:
+        """The model-fit settings a fitted model records (and is found by)."""
+        return {}
 
     # Optimiser settings of SPEC (Adam): policy learning rate and betas.
     policy_lr: float
@@ -62,26 +72,46 @@ class Domain(ABC):
 
 
 class GridworldDomain(Domain):
-    name = "gridworld"
-    env_id = envs.GRIDWORLD_ID
+    """The two-areas gridworld, in one of its layouts (SPEC §2): ``gridworld`` is v1 (the
+    paper's experiments), ``gridworld-v0`` the first reconstruction."""
+
     default_n = 1000
     gamma = gw.GAMMA
-    horizon = gw.HORIZON
     discrete = True
+    policy_lr = 0.2
+    policy_betas = (0.9, 0.999)
+
+    def __init__(self, layout: gw.Layout, name: str) -> None:
+        self.layout, self.name = layout, name
+        self.env_id = layout.env_id
+        self.horizon = layout.horizon
+
+    def train_defaults(self) -> dict:
+        """v1 fits its model as the paper did (Adam, lr 0.01, 500 steps from W = 0); v0
+        keeps the exact argmax it was first reproduced with."""
+        if self.layout is gw.V1:
+            return {"model_fit": "adam", "model_steps": 500, "model_lr": 0.01}
+        return {}  # v0 (exact fit): as first recorded, so its earlier runs keep their config hashes
 
     def behaviour_policy(self, policy_seed: int) -> TabularSoftmaxPolicy:
-        """Lower area: logit 20 on "up" (3), or "left" (2) on row 2, columns 1-4; upper
-        area: logits i.i.d. N(0, 0.1^2) from ``policy_seed``."""
+        """Upper area: logits i.i.d. N(0, 0.1^2) from ``policy_seed``. Lower area, v0: logit
+        20 on "up" (3), or "left" (2) on row 2, columns 1-4. v1: deterministic and exactly
+        fixed (zero score): action 0 (lower-area effect right) while it moves the agent,
+        i.e. left of column 4, else action 3 (effect up)."""
         logits = np.zeros((gw.N_STATES, gw.N_ACTIONS))
         rng = np.random.default_rng(policy_seed)
         upper = [s for s in range(gw.N_STATES) if gw.is_upper(s)]
         logits[upper] = rng.normal(0.0, UPPER_INIT_STD, size=(len(upper), gw.N_ACTIONS))
-        for s in range(gw.N_STATES):
-            if gw.is_upper(s):
-                continue
-            row, col = divmod(s, gw.N_COLS)
-            logits[s, 2 if (row == 2 and col > 0) else 3] = BEHAVIOUR_LOGIT
-        return TabularSoftmaxPolicy(torch.tensor(logits))
+        lower = [s for s in range(gw.N_STATES) if not gw.is_upper(s)]
+        if self.layout is gw.V0:
+            for s in lower:
+                row, col = divmod(s, gw.N_COLS)
+                logits[s, 2 if (row == 2 and col > 0) else 3] = BEHAVIOUR_LOGIT
+            return TabularSoftmaxPolicy(torch.tensor(logits))
+        fixed = np.full(gw.N_STATES, -1, dtype=np.int64)
+        for s in lower:
+            fixed[s] = 0 if s % gw.N_COLS < gw.N_COLS - 1 else 3
+        return TabularSoftmaxPolicy(torch.tensor(logits), torch.as_tensor(fixed))
 
     def collect(self, policy: Policy, n: int, rng: np.random.Generator) -> TrajectoryBatch:
         assert isinstance(policy, TabularSoftmaxPolicy)
@@ -92,11 +122,11 @@ class GridworldDomain(Domain):
         rew = np.zeros((n, H))
         term = np.zeros((n, H), dtype=bool)
         mask = np.zeros((n, H), dtype=bool)
-        s = gw.sample_initial(rng, n)
+        s = self.layout.sample_initial(rng, n)
         alive = np.ones(n, dtype=bool)
         for t in range(H):
             a = policy.sample_np(s, rng)
-            s2, r, done = gw.step_batch(s, a, rng)
+            s2, r, done = self.layout.step_batch(s, a, rng)
             mask[:, t] = alive
             obs[:, t], act[:, t], nxt[:, t], rew[:, t], term[:, t] = s, a, s2, r, done
             alive = alive & ~done
@@ -118,16 +148,27 @@ class GridworldDomain(Domain):
             mask_NT=torch.as_tensor(mask),
         )
 
-    policy_lr = 0.2
-    policy_betas = (0.9, 0.999)
-
     def make_model(self, settings: dict | None = None) -> GridworldEffectModel:
-        return GridworldEffectModel()
+        st = {**self.train_defaults(), **(settings or {})}
+        return GridworldEffectModel(layout=self.layout, fit=st.get("model_fit", "exact"),
+                                    steps=int(st.get("model_steps", 500)), lr=float(st.get("model_lr", 0.01)))
+
+    def model_settings(self, settings: dict | None = None) -> dict:
+        """The model-fit settings a model row records (and is found by)."""
+        st = {**self.train_defaults(), **(settings or {})}
+        if st.get("model_fit", "exact") == "exact":
+            return {"model_fit": "exact"}
+        return {"model_fit": "adam", "model_steps": int(st.get("model_steps", 500)), "model_lr": float(st.get("model_lr", 0.01))}
 
     def q_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
         """Exact DP under the model's transition tensor, read at the data's (s, a)."""
         q_SA, _ = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
         return q_SA[batch.obs_NT, batch.act_NT]
+
+    def v_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
+        """``V_hat(s) = sum_a pi(a|s) Q_hat(s, a)`` under the model (exact), at the data's states."""
+        _, v_S = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
+        return v_S[batch.obs_NT]
 
     def evaluate_return(self, policy, generator=None, settings: dict | None = None) -> float:
         """Exact J from the initial distribution (DP on the true dynamics)."""
@@ -136,7 +177,7 @@ class GridworldDomain(Domain):
 
     # Exact quantities (tabular only).
     def true_transitions(self) -> torch.Tensor:
-        return gw.transition_tensor()
+        return self.layout.transition_tensor()
 
     def rewards(self) -> torch.Tensor:
         return torch.as_tensor(gw.REWARD)
@@ -212,6 +253,22 @@ class MinigolfDomain(Domain):
         out[m] = q
         return out
 
+    def v_values(self, policy, model, batch, generator, settings: dict | None = None) -> torch.Tensor:
+        """Monte Carlo ``V(s)``: the mean of M imagined rollouts of H steps from each data
+        state, each starting with a fresh action ``a ~ pi(.|s)`` (SPEC §1)."""
+        from envs import minigolf as mg
+
+        st = {**self.train_defaults(), **(settings or {})}
+        M, m = int(st["rollouts"]), batch.mask_NT
+        obs = batch.obs_NT[m]  # [B, 1]
+        obs_BM = obs.repeat_interleave(M, dim=0)  # [B*M, 1]: one rollout per fresh action
+        act_BM = policy.sample(obs_BM, generator)
+        v = rollout_q(policy, model, obs_BM, act_BM, rollouts=1, horizon=int(st["rollout_horizon"]), gamma=self.gamma,
+                      reward_fn=mg.reward_and_termination, generator=generator)
+        out = torch.zeros(m.shape, dtype=torch.float64)
+        out[m] = v.reshape(-1, M).mean(-1)
+        return out
+
     def evaluate_return(self, policy, generator, settings: dict | None = None) -> float:
         """Monte Carlo return on the real env over ``eval_episodes`` episodes; every draw is
         made up front from ``generator``, so policies evaluated with the same generator
@@ -237,8 +294,9 @@ class MinigolfDomain(Domain):
         return float(ret.mean())
 
 
-_DOMAINS: dict[str, Domain] = {d.name: d for d in (GridworldDomain(), MinigolfDomain())}
-_ALIASES = {d.env_id: d.name for d in _DOMAINS.values()}
+_DOMAINS: dict[str, Domain] = {d.name: d for d in (
+    GridworldDomain(gw.V1, "gridworld"), GridworldDomain(gw.V0, "gridworld-v0"), MinigolfDomain())}
+_ALIASES = {d.env_id: d.name for d in _DOMAINS.values()} | {"gridworld-v1": "gridworld"}
 
 
 def domain_names() -> list[str]:

@@ -56,7 +56,7 @@ def gridworld_metrics(
     g_model = mvg_estimate(policy, train, tabular_q_at(q_model, train), domain.gamma)
     g_oracle = mvg_estimate(policy, train, tabular_q_at(q_true, train), domain.gamma)
     g_exact = softmax_policy_gradient(
-        domain.true_transitions(), R, policy.logits, domain.initial_distribution(), domain.gamma
+        domain.true_transitions(), R, None, domain.initial_distribution(), domain.gamma, pi_SA=pi
     ).reshape(-1)
     out = {
         "q_mse": float(((q_model - q_true) ** 2).mean()),

@@ -63,24 +63,34 @@ class TransitionModel(ABC):
 class GridworldEffectModel(TransitionModel):
     """``p_hat(m | s, a) = softmax(W[a])`` over the 5 movement effects (SPEC §2).
 
-    The next state is ``MOVE[s, m]`` with the env's known geometry, so
+    The next state is ``MOVE[s, m]`` with the layout's known geometry, so
     ``p_hat(s' | s, a) = sum_m p_hat(m | a) 1[s' = MOVE[s, m]]``; one effect table for all
     states means the class can represent only one of the two areas.
 
-    The weighted log-likelihood is concave in the effect probabilities and separates over
-    actions, so the fit solves, per action, a concave programme on the 5-simplex: a few
-    expectation-maximisation steps from the uniform table, then SLSQP (scipy) to the
-    optimum. Every fit starts from the uniform table (EM's multiplicative updates cannot
-    revive an effect a previous fit drove to zero; the optimum does not depend on the
-    start). Transitions are
-    first pooled into (action, set of consistent effects) groups, so each EM step costs
-    O(#groups) whatever the dataset size.
+    Two fits of the weighted log-likelihood (weights normalised to sum to one), both on
+    transitions first pooled into (action, set of consistent effects) groups, so each step
+    costs O(#groups) whatever the dataset size:
+
+    - ``fit="exact"``: the argmax. The objective is concave in the effect probabilities and
+      separates over actions, so per action a concave programme on the 5-simplex: a few
+      expectation-maximisation steps from the uniform table, then SLSQP (scipy) to the
+      optimum (EM's multiplicative updates cannot revive an effect a previous fit drove to
+      zero, so every fit starts from the uniform table; the optimum does not depend on it).
+    - ``fit="adam"``: the paper's protocol (App. B.1, SPEC §2 v1): ``steps`` full-batch Adam
+      steps (lr ``lr``, betas (0.9, 0.999), eps 1e-8) on ``-sum w log p_hat`` from ``W = 0``,
+      every fit. It stops short of the argmax where the weights are spread thin -- which
+      is what the paper's Table 1 reflects.
     """
 
     kind = "gridworld-effects"
+    FITS = ("exact", "adam")
 
-    def __init__(self, W: torch.Tensor | None = None, *, em_steps: int = 50, tol: float = 1e-13) -> None:
+    def __init__(self, W: torch.Tensor | None = None, *, layout: gw.Layout = gw.V0, fit: str = "exact",
+                 steps: int = 500, lr: float = 0.01, em_steps: int = 50, tol: float = 1e-13) -> None:
+        if fit not in self.FITS:
+            raise ValueError(f"unknown model fit {fit!r}: use one of {', '.join(self.FITS)}")
         self.W = torch.zeros(gw.N_ACTIONS, gw.N_EFFECTS, dtype=DTYPE) if W is None else torch.as_tensor(W, dtype=DTYPE)
+        self.layout, self.fit_method, self.steps, self.lr = layout, fit, int(steps), float(lr)
         self.em_steps = em_steps
         self.tol = tol
 
@@ -90,7 +100,7 @@ class GridworldEffectModel(TransitionModel):
 
     def transition_tensor(self) -> torch.Tensor:
         """``P_hat[s, a, s']`` for DP (goal absorbing, as in the geometry)."""
-        return gw.effects_to_transitions(self.effect_probs())
+        return self.layout.effects_to_transitions(self.effect_probs())
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         return torch.log(self.transition_tensor()[obs.long(), act.long(), next_obs.long()])
@@ -99,31 +109,38 @@ class GridworldEffectModel(TransitionModel):
         """``argmax_{s'} p_hat(s' | s, a)``, ``[S, A]`` (ties: the lowest state index)."""
         return self.transition_tensor().argmax(-1)
 
-    @staticmethod
-    def consistent_effects(obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    def consistent_effects(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         """``C[..., m] = 1[MOVE[s, m] == s']``: the effects that explain each transition."""
-        move = torch.as_tensor(gw.MOVE)
+        move = torch.as_tensor(self.layout.MOVE)
         return move[obs.long()] == next_obs.long()[..., None]
 
-    def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
+    def pooled(self, batch: TrajectoryBatch, weights_NT: torch.Tensor):
+        """``(w_G, a_G, C_GM)``: the transitions' weights summed per (action, consistent-effect
+        pattern) group (4 x 2^5 groups at most), each group's action and pattern."""
         m = batch.mask_NT
         act = batch.act_NT[m].long()
         cons = self.consistent_effects(batch.obs_NT[m], batch.next_obs_NT[m])
         if not bool(cons.any(-1).all()):
-            raise ValueError("a transition is not explained by any movement effect: not gridworld data")
+            raise ValueError(f"a transition is not explained by any movement effect: not {self.layout.env_id} data")
         w = weights_NT[m].to(DTYPE)
-        # Pool into groups (action, consistent-effect pattern): 4 x 2^5 at most.
         code = (cons.long() * (2 ** torch.arange(gw.N_EFFECTS))).sum(-1)
         key = act * 32 + code
         pooled = torch.zeros(gw.N_ACTIONS * 32, dtype=DTYPE).index_add_(0, key, w)
         keys = torch.nonzero(pooled > 0).squeeze(1)
-        gw_, ga = pooled[keys], keys // 32
         gc = ((keys % 32)[:, None] // (2 ** torch.arange(gw.N_EFFECTS))) % 2 == 1  # [G, M]
-        p = torch.full((gw.N_ACTIONS, gw.N_EFFECTS), 1.0 / gw.N_EFFECTS, dtype=DTYPE)
+        return pooled[keys], keys // 32, gc
+
+    def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
+        gw_, ga, gc = self.pooled(batch, weights_NT)
 
         def nll(p: torch.Tensor) -> float:
             return -float((gw_ * torch.log((p[ga] * gc).sum(-1))).sum())
 
+        if self.fit_method == "adam":
+            W, grad_max = adam_effect_fit(gw_.numpy(), ga.numpy(), gc.numpy().astype(float), steps=self.steps, lr=self.lr)
+            self.W = torch.from_numpy(W)
+            return FitResult(loss=nll(self.effect_probs()), iterations=self.steps, converged=grad_max < 1e-6)
+        p = torch.full((gw.N_ACTIONS, gw.N_EFFECTS), 1.0 / gw.N_EFFECTS, dtype=DTYPE)
         # A few EM steps from the uniform table bring p near the optimum ...
         for _ in range(self.em_steps):
             resp = p[ga] * gc
@@ -148,10 +165,45 @@ class GridworldEffectModel(TransitionModel):
         return FitResult(loss=nll(self.effect_probs()), iterations=iters, converged=bool(converged))
 
     def state_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "W": self.W.tolist()}
+        return {"kind": self.kind, "W": self.W.tolist(), "layout": self.layout.version}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.W = torch.tensor(np.asarray(state["W"], dtype=np.float64))
+        if "layout" in state and state["layout"] != self.layout.version:
+            raise ValueError(f"model of gridworld {state['layout']} loaded into a {self.layout.version} model")
+
+
+def effect_nll_grad(W: np.ndarray, w: np.ndarray, a: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Gradient in ``W`` ``[A, M]`` of ``-sum_g w_g log(C_g . softmax(W[a_g]))``:
+    ``d/dW[a, m] = p_am (sum_{g: a_g = a} w_g) - p_am sum_{g: a_g = a} w_g C_gm / (C_g . p_a)``."""
+    z = W - W.max(-1, keepdims=True)
+    p = np.exp(z)
+    p /= p.sum(-1, keepdims=True)
+    pg = p[a]  # [G, M]
+    lik = np.maximum((pg * C).sum(-1), 1e-300)
+    resp = (w / lik)[:, None] * C  # [G, M]
+    tot = np.zeros(W.shape[0])
+    np.add.at(tot, a, w)
+    acc = np.zeros_like(W)
+    np.add.at(acc, a, resp)
+    return p * tot[:, None] - p * acc
+
+
+def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, lr: float,
+                    betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> tuple[np.ndarray, float]:
+    """``steps`` Adam steps (torch.optim.Adam's update, step for step) from ``W = 0`` on the
+    pooled weighted NLL; returns ``(W, max |gradient| at the end)``."""
+    b1, b2 = betas
+    W = np.zeros((gw.N_ACTIONS, gw.N_EFFECTS))
+    m = np.zeros_like(W)
+    v = np.zeros_like(W)
+    for t in range(1, steps + 1):
+        g = effect_nll_grad(W, w, a, C)
+        m = b1 * m + (1 - b1) * g
+        v = b2 * v + (1 - b2) * g * g
+        denom = np.sqrt(v) / math.sqrt(1 - b2**t) + eps
+        W = W - (lr / (1 - b1**t)) * m / denom
+    return W, float(np.abs(effect_nll_grad(W, w, a, C)).max())
 
 
 def _solve_simplex_row(w: np.ndarray, C: np.ndarray, p0: np.ndarray, tol: float):

@@ -87,26 +87,31 @@ def select_datasets(store: Store, ids: list[int] | None, env: str | None = None)
 
 
 def fit_models(
-    store: Store, datasets: list[DatasetRow], *, weighting: str, q: float, advance: Progress = _noop,
+    store: Store, datasets: list[DatasetRow], *, weighting: str, q: float, settings: dict | None = None,
+    advance: Progress = _noop,
 ) -> list[Made]:
-    """Fit one model per dataset at the behaviour policy (rho = 1); existing fits are reused."""
+    """Fit one model per dataset at the behaviour policy (rho = 1); existing fits (same
+    weighting, q and model-fit settings, e.g. ``model_fit = "adam"``) are reused."""
     check_weighting(weighting)
     out: list[Made] = []
     for ds in datasets:
-        row = store.find_model(ds.id, weighting, q)
+        domain = get_domain(ds.env_id)
+        fit_settings = domain.model_settings(settings)
+        row = store.find_model(ds.id, weighting, q, fit_settings)
         created = row is None
         if not created and not store.artifact_ok(row):
             store.delete_model(row.id)  # its file is missing or corrupt: fit it again
             row, created = None, True
         if created:
-            domain = get_domain(ds.env_id)
             batch = store.load_dataset(ds)
             policy = domain.behaviour_policy(ds.policy_seed)
             w = transition_weights(weighting, policy, batch, domain.gamma, q)
-            model = domain.make_model()
+            model = domain.make_model(settings)
             fit = model.fit(batch, w)
+            optimiser = (("em+slsqp" if model.fit_method == "exact" else "adam") if isinstance(model, GridworldEffectModel)
+                         else "adam+lbfgs")
             config = {"weighting": weighting, "q": q, "policy": "behaviour", "policy_seed": ds.policy_seed,
-                      "optimiser": "em" if isinstance(model, GridworldEffectModel) else "adam", "converged": fit.converged}
+                      "optimiser": optimiser, "converged": fit.converged, **fit_settings}
             row = store.add_model(dataset=ds, kind=model.kind, weighting=weighting, q=q, state=model.state_dict(),
                                   fit_loss=fit.loss, fit_iterations=fit.iterations, config=config)
         out.append(Made("model", row.id, created, {"dataset_id": ds.id, "weighting": weighting, "q": q,
@@ -137,7 +142,7 @@ def evaluate_models(store: Store, models: list[ModelRow], *, force: bool = False
 def _evaluate_one(store: Store, mo: ModelRow) -> EvaluationRow:
     domain = get_domain(mo.env_id)
     ds = store.get_dataset(mo.dataset_id)
-    model = domain.make_model()
+    model = domain.make_model(mo.config)
     model.load_state_dict(store.load_model_state(mo))
     train = store.load_dataset(ds)
     val_row = store.validation_for(ds.id)

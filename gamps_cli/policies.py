@@ -73,17 +73,28 @@ class TabularSoftmaxPolicy(Policy):
     """Softmax over ``n_actions`` with logits ``theta[s, :]`` (linear in the one-hot state).
 
     ``theta`` is stored flat, row-major: entry ``s * n_actions + a``.
+
+    ``fixed`` (optional, ``[S]`` ints, -1 = free) makes some states deterministic and
+    exactly fixed: probability 1 on ``fixed[s]``, log-probability 0 (``-inf`` for the other
+    actions) and a score of exactly 0, whatever their logits -- so no estimator moves them
+    (SPEC §2, v1's lower area), rather than a large logit with a tiny score.
     """
 
-    def __init__(self, logits: torch.Tensor) -> None:
+    def __init__(self, logits: torch.Tensor, fixed: torch.Tensor | None = None) -> None:
         logits = torch.as_tensor(logits, dtype=DTYPE)
         if logits.dim() != 2:
             raise ValueError(f"tabular logits must be [S, A], got shape {tuple(logits.shape)}")
         self.n_states, self.n_actions = logits.shape
         self.theta = logits.reshape(-1).clone()
+        self.fixed = None if fixed is None else torch.as_tensor(fixed, dtype=torch.long).clone()
+        if self.fixed is not None:
+            if self.fixed.shape != (self.n_states,) or bool((self.fixed >= self.n_actions).any()):
+                raise ValueError(f"fixed must be [S] = [{self.n_states}] actions in -1..{self.n_actions - 1}")
+            self._fixed_rows = self.fixed >= 0
+            self._fixed_onehot = torch.nn.functional.one_hot(self.fixed.clamp_min(0), self.n_actions).to(DTYPE)
 
     def with_params(self, theta: torch.Tensor) -> "TabularSoftmaxPolicy":
-        return TabularSoftmaxPolicy(theta.reshape(self.n_states, self.n_actions))
+        return TabularSoftmaxPolicy(theta.reshape(self.n_states, self.n_actions), self.fixed)
 
     @property
     def logits(self) -> torch.Tensor:
@@ -92,19 +103,36 @@ class TabularSoftmaxPolicy(Policy):
 
     def log_table(self) -> torch.Tensor:
         """``log pi(a | s)`` for every state and action, ``[S, A]``."""
-        return torch.log_softmax(self.logits, dim=-1)
+        table = torch.log_softmax(self.logits, dim=-1)
+        if self.fixed is None:
+            return table
+        fixed_log = torch.where(self._fixed_onehot > 0, 0.0, -math.inf).to(DTYPE)
+        return torch.where(self._fixed_rows[:, None], fixed_log, table)
 
     def probs(self) -> torch.Tensor:
         """``pi(a | s)``, ``[S, A]``."""
-        return torch.softmax(self.logits, dim=-1)
+        table = torch.softmax(self.logits, dim=-1)
+        if self.fixed is None:
+            return table
+        return torch.where(self._fixed_rows[:, None], self._fixed_onehot, table)
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self.log_table()[obs.long(), act.long()]
 
     def _score_rows(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """The non-zero row of each score: ``onehot(a) - pi(. | s)``, ``[..., A]``."""
+        """The non-zero row of each score: ``onehot(a) - pi(. | s)``, ``[..., A]`` (exactly
+        zero in fixed states)."""
         onehot = torch.nn.functional.one_hot(act.long(), self.n_actions).to(DTYPE)
-        return onehot - self.probs()[obs.long()]
+        rows = onehot - self.probs()[obs.long()]
+        if self.fixed is None:
+            return rows
+        return torch.where(self._fixed_rows[obs.long()][..., None], torch.zeros_like(rows), rows)
+
+    def score_table(self) -> torch.Tensor:
+        """The full score of every (s, a): ``[S, A, P]`` (``P = S * A``)."""
+        s = torch.arange(self.n_states).repeat_interleave(self.n_actions)
+        a = torch.arange(self.n_actions).repeat(self.n_states)
+        return self.score(s, a).reshape(self.n_states, self.n_actions, self.n_params)
 
     def score(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         rows = self._score_rows(obs, act)

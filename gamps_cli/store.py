@@ -435,13 +435,21 @@ class Store:
         with self.session() as s:
             return list(s.scalars(q))
 
-    def find_model(self, dataset_id: int, weighting: str, q: float) -> ModelRow | None:
-        """The model of this dataset and weighting (and q: the ML weights do not depend on q)."""
+    def find_model(self, dataset_id: int, weighting: str, q: float, fit_settings: dict[str, Any] | None = None) -> ModelRow | None:
+        """The model of this dataset and weighting (and q: the ML weights do not depend on q)
+        fitted with ``fit_settings`` (model-fit keys of its config; a row without the key
+        ``model_fit`` was fitted exactly, as every model before the setting existed)."""
         query = sa.select(ModelRow).where(ModelRow.dataset_id == dataset_id, ModelRow.weighting == weighting)
         if weighting != "ml":
             query = query.where(ModelRow.q == q)
         with self.session() as s:
-            return s.scalars(query.order_by(ModelRow.id)).first()
+            rows = list(s.scalars(query.order_by(ModelRow.id)))
+        want = fit_settings or {}
+        for row in rows:
+            have = {"model_fit": "exact", **row.config}
+            if all(have.get(k) == v for k, v in want.items()):
+                return row
+        return None
 
     # -- evaluations ----------------------------------------------------------
     def add_evaluation(self, *, model: ModelRow, validation_id: int | None, metrics: dict[str, float], config: dict[str, Any]) -> EvaluationRow:

@@ -50,14 +50,17 @@ def expected_return(
 
 
 def softmax_policy_gradient(
-    P_SAS: torch.Tensor, R_SA: torch.Tensor, logits_SA: torch.Tensor, mu_S: torch.Tensor, gamma: float
+    P_SAS: torch.Tensor, R_SA: torch.Tensor, logits_SA: torch.Tensor | None, mu_S: torch.Tensor, gamma: float,
+    *, pi_SA: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Closed-form ``grad_theta J`` of a tabular softmax policy, ``[S, A]``.
 
     Policy gradient theorem with the discounted visitation:
-    ``dJ/dtheta[s, b] = d(s) pi(b|s) (Q(s, b) - V(s))``.
+    ``dJ/dtheta[s, b] = d(s) pi(b|s) (Q(s, b) - V(s))``. Pass ``pi_SA`` instead of the
+    logits for a policy with fixed deterministic rows (their gradient is exactly 0:
+    ``Q(s, b) = V(s)`` where ``pi(b|s) = 1``).
     """
-    pi = torch.softmax(logits_SA, dim=-1)
+    pi = torch.softmax(logits_SA, dim=-1) if pi_SA is None else pi_SA
     Q, V = evaluate_policy(P_SAS, R_SA, pi, gamma)
     d = discounted_visitation(P_SAS, pi, mu_S, gamma)
     return d[:, None] * pi * (Q - V[:, None])

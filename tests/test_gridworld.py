@@ -83,7 +83,7 @@ def test_rewards_and_initial_states():
 
 
 def test_check_env_clean():
-    env = gym.make(envs.GRIDWORLD_ID)
+    env = gym.make(envs.GRIDWORLD_V0_ID)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_env(env.unwrapped)
@@ -103,7 +103,7 @@ def test_step_batch_frequencies_match_P():
 
 
 def test_env_episode_uses_the_same_dynamics():
-    env = gym.make(envs.GRIDWORLD_ID)
+    env = gym.make(envs.GRIDWORLD_V0_ID)
     obs, _ = env.reset(seed=3)
     assert obs in gw.INITIAL_STATES
     # Deterministic route through the upper area: from (1,0) "up" reaches the goal.
@@ -121,7 +121,7 @@ def test_env_episode_uses_the_same_dynamics():
 
 def test_same_seed_same_episode():
     def run(seed):
-        env = gym.make(envs.GRIDWORLD_ID)
+        env = gym.make(envs.GRIDWORLD_V0_ID)
         obs, _ = env.reset(seed=seed)
         traj = [obs]
         for a in [3, 3, 2, 2, 2, 3, 0, 1]:

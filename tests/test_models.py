@@ -10,7 +10,7 @@ from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.models import GridworldEffectModel
 from gamps_cli.weighting import transition_weights
 
-D = get_domain("gridworld")
+D = get_domain("gridworld-v0")
 
 
 def weighted_ll(W, batch, w):

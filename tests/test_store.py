@@ -29,7 +29,7 @@ from gamps_cli.errors import CorruptArtifactError, GampsError, SchemaError
 from gamps_cli.store import DatasetRow, EvaluationRow, Meta, ModelRow, Store, resolve_location
 
 FIELDS = ("obs_NT", "act_NT", "rew_NT", "next_obs_NT", "terminated_NT", "truncated_NT", "logp_b_NT", "mask_NT")
-GRID = get_domain("gridworld")
+GRID = get_domain("gridworld-v0")
 
 
 # =========================================================================== helpers

@@ -33,7 +33,7 @@ from gamps_cli.train import Diverged, Loop, absorbing_mask, make_config, run_loo
 from gamps_cli.value import evaluate_policy, softmax_policy_gradient
 from gamps_cli.weighting import importance_weights
 
-GRID = get_domain("gridworld")
+GRID = get_domain("gridworld-v0")
 GAMMA = GRID.gamma
 LOWER = slice(10, 25)  # states of rows 2-4
 UPPER = slice(0, 10)  # states of rows 0-1
@@ -91,7 +91,7 @@ def true_q(policy: TabularSoftmaxPolicy) -> torch.Tensor:
 
 def loop_at(algo: str, policy: TabularSoftmaxPolicy, batch: TrajectoryBatch, baseline: str = "optimal") -> Loop:
     """A Loop over ``batch`` whose current theta is ``policy``'s."""
-    cfg = make_config(algo, "gridworld", batch.n_trajectories, 1, baseline=baseline)
+    cfg = make_config(algo, "gridworld-v0", batch.n_trajectories, 1, baseline=baseline)
     loop = Loop(cfg, batch, seed=0)
     with torch.no_grad():
         loop.theta.copy_(policy.theta)
@@ -115,7 +115,7 @@ def make_store(path) -> Store:
 
 
 def specs_of(algos, seeds, n=50, iterations=4, **overrides) -> list[RunSpec]:
-    return [RunSpec(make_config(a, "gridworld", n, iterations, **overrides), s) for a in algos for s in seeds]
+    return [RunSpec(make_config(a, "gridworld-v0", n, iterations, **overrides), s) for a in algos for s in seeds]
 
 
 def frame(store: Store) -> pd.DataFrame:
@@ -355,7 +355,7 @@ def batch300():
 def test_short_run_improves_the_true_return(batch300, algo):
     """Measured (N = 300, seed 0): -12.12 -> -6.63 (gamps), -7.03 (ml) in 10 iterations."""
     recs = []
-    reason = run_loop(make_config(algo, "gridworld", 300, 10), batch300, 0, lambda rec, st: recs.append(rec))
+    reason = run_loop(make_config(algo, "gridworld-v0", 300, 10), batch300, 0, lambda rec, st: recs.append(rec))
     assert reason == ""
     assert [r.k for r in recs] == list(range(11))
     initial = GRID.evaluate_return(GRID.behaviour_policy(0))
@@ -372,7 +372,7 @@ def test_run_loop_ess_stop(batch300):
     """min_ess_ratio 0.99: theta_0 = pi_b gives ESS = N (ratio 1), the first step lowers it
     (measured ESS 261.5 at iteration 1), so the run stops there without a further step."""
     recs = []
-    reason = run_loop(make_config("gamps", "gridworld", 300, 10, min_ess_ratio=0.99), batch300, 0,
+    reason = run_loop(make_config("gamps", "gridworld-v0", 300, 10, min_ess_ratio=0.99), batch300, 0,
                       lambda rec, st: recs.append(rec))
     assert "ESS" in reason and "0.99" in reason
     assert [r.k for r in recs] == [0, 1]
@@ -382,7 +382,7 @@ def test_run_loop_ess_stop(batch300):
 
 def test_checkpoint_resumes_to_the_same_run(batch300):
     """run_loop from the checkpoint emitted after iteration 2 continues exactly."""
-    cfg = make_config("gamps", "gridworld", 300, 5)
+    cfg = make_config("gamps", "gridworld-v0", 300, 5)
     full, states = [], []
     run_loop(cfg, batch300, 3, lambda rec, st: (full.append(rec), states.append(st)))
     rest = []
@@ -395,7 +395,7 @@ def test_checkpoint_resumes_to_the_same_run(batch300):
 def test_huge_learning_rate_raises_diverged(batch300):
     """Adam's bias-corrected step lr / (1 - beta1) = 1e309 overflows: non-finite theta."""
     with pytest.raises(Diverged, match="non-finite"):
-        run_loop(make_config("gpomdp", "gridworld", 300, 3, policy_lr=1e308), batch300, 0, lambda *a: None)
+        run_loop(make_config("gpomdp", "gridworld-v0", 300, 3, policy_lr=1e308), batch300, 0, lambda *a: None)
 
 
 # =========================================================================== runner: store, workers, resume

@@ -97,7 +97,7 @@ def test_closed_form_gradient_matches_finite_differences(seed):
 
 
 def test_closed_form_gradient_matches_autograd_at_behaviour():
-    logits = get_domain("gridworld").behaviour_policy(0).logits.clone().requires_grad_(True)
+    logits = get_domain("gridworld-v0").behaviour_policy(0).logits.clone().requires_grad_(True)
     J = expected_return(P, R, torch.softmax(logits, -1), MU, GAMMA)
     (auto,) = torch.autograd.grad(J, logits)
     torch.testing.assert_close(softmax_policy_gradient(P, R, logits.detach(), MU, GAMMA), auto, rtol=1e-9, atol=1e-12)

@@ -64,7 +64,7 @@ def test_gamps_weights_equal_plain_loop(seed, q):
 
 
 def test_importance_weights_exactly_one_at_behaviour():
-    d = get_domain("gridworld")
+    d = get_domain("gridworld-v0")
     pb = d.behaviour_policy(0)
     batch = d.collect(pb, 200, data_rng(0, "train"))
     rho = importance_weights(pb, batch)
@@ -75,7 +75,7 @@ def test_importance_weights_exactly_one_at_behaviour():
 def test_gamps_weights_vanish_on_deterministic_part():
     """At pi_b the lower area's scores are ~1e-8, so the weights of a trajectory's
     lower-area prefix are negligible compared with its upper-area transitions."""
-    d = get_domain("gridworld")
+    d = get_domain("gridworld-v0")
     pb = d.behaviour_policy(0)
     batch = d.collect(pb, 200, data_rng(1, "train"))
     w = normalise(gradient_aware_weights(pb, batch, d.gamma, 2.0))
