@@ -7,11 +7,12 @@ then the copy shipped beside the package (the repository's).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from gamps_cli.errors import ConfigError
 
@@ -54,10 +55,29 @@ class Experiment:
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(Experiment)}
-EXTRA_KEYS = frozenset({
-    "policy_lr", "model_lr", "baseline", "rollouts", "rollout_horizon", "eval_episodes", "min_ess_ratio",
-})
-"""Settings kept in ``Experiment.extra`` (read by the stages that use them)."""
+def _positive_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+
+def _positive_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+
+
+EXTRA_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "policy_lr": (_positive_number, "a positive finite number"),
+    "model_lr": (_positive_number, "a positive finite number"),
+    "baseline": (lambda v: v in ("none", "optimal"), '"none" or "optimal"'),
+    "rollouts": (_positive_int, "a positive integer"),
+    "rollout_horizon": (_positive_int, "a positive integer"),
+    "eval_episodes": (_positive_int, "a positive integer"),
+    "min_ess_ratio": (lambda v: _positive_number(v) and v <= 1, "a number in (0, 1]"),
+    "model_fit": (lambda v: v in ("adam", "exact"), '"adam" (the paper\'s Adam fit) or "exact" (the argmax)'),
+    "model_steps": (_positive_int, "a positive integer"),
+    "record_bounds": (lambda v: isinstance(v, bool), "true or false"),
+}
+"""Settings kept in ``Experiment.extra`` (read by the stages that use them), each with its
+check and what a valid value is."""
+EXTRA_KEYS = frozenset(EXTRA_CHECKS)
 _TYPES = {"runs": int, "n_trajectories": int, "n_validation": int, "policy_seed": int, "iterations": int}
 
 
@@ -95,6 +115,9 @@ def _parse(name: str, table: dict[str, Any], p: Path) -> Experiment:
     kwargs: dict[str, Any] = {"name": name, "extra": {}}
     for key, value in table.items():
         if key in EXTRA_KEYS:
+            check, valid = EXTRA_CHECKS[key]
+            if not check(value):
+                raise ConfigError(f"{p}: [{name}] {key} = {value!r} is invalid: give {valid}")
             kwargs["extra"][key] = value
             continue
         if key not in _FIELDS or key in ("name", "extra"):

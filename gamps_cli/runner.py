@@ -168,7 +168,7 @@ def execute(
     def write(run_id: int, rec: IterationRecord, state: bytes) -> None:
         done = rec.k + 1 if rec.grad_norm is not None else rec.k
         store.record_iteration(run_id, k=rec.k, ret=rec.ret, grad_norm=rec.grad_norm, ess=rec.ess, fit_loss=rec.fit_loss,
-                               times=rec.times, iterations_done=done, checkpoint=state)
+                               times=rec.times, iterations_done=done, checkpoint=state, metrics=rec.metrics)
         finals[run_id] = rec.ret
         if on_iteration:
             on_iteration(run_id, rec)

@@ -171,6 +171,13 @@ MIGRATIONS = {1: _migrate_1_to_2}
 """``MIGRATIONS[v]`` upgrades a store of schema ``v`` to ``v + 1`` (named, versioned, each in one transaction)."""
 
 
+def fitted_with(model: ModelRow, fit_settings: dict[str, Any] | None) -> bool:
+    """Whether the model was fitted with these model-fit settings (a row without the key
+    ``model_fit`` was fitted exactly, as every model was before the setting existed)."""
+    have = {"model_fit": "exact", **model.config}
+    return all(have.get(k) == v for k, v in (fit_settings or {}).items())
+
+
 def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -444,12 +451,7 @@ class Store:
             query = query.where(ModelRow.q == q)
         with self.session() as s:
             rows = list(s.scalars(query.order_by(ModelRow.id)))
-        want = fit_settings or {}
-        for row in rows:
-            have = {"model_fit": "exact", **row.config}
-            if all(have.get(k) == v for k, v in want.items()):
-                return row
-        return None
+        return next((row for row in rows if fitted_with(row, fit_settings)), None)
 
     # -- evaluations ----------------------------------------------------------
     def add_evaluation(self, *, model: ModelRow, validation_id: int | None, metrics: dict[str, float], config: dict[str, Any]) -> EvaluationRow:
@@ -478,7 +480,8 @@ class Store:
                 rows.append({
                     "evaluation_id": ev.id, "model_id": mo.id, "dataset_id": ds.id, "env_id": ds.env_id,
                     "n_trajectories": ds.n_trajectories, "seed": ds.seed, "policy_seed": ds.policy_seed,
-                    "weighting": mo.weighting, "q": mo.q, **ev.metrics,
+                    "weighting": mo.weighting, "q": mo.q, "model_fit": mo.config.get("model_fit", "exact"),
+                    "model_steps": mo.config.get("model_steps"), **ev.metrics,
                 })
         return pd.DataFrame(rows)
 

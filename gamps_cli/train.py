@@ -55,8 +55,10 @@ class TrainConfig:
     """Adam learning rate of the policy."""
     policy_betas: tuple[float, float] = (0.9, 0.999)
     """Adam betas of the policy."""
-    baseline: str = "optimal"
-    """Baseline of the model-free estimators: optimal | none."""
+    baseline: str = "none"
+    """Baselines, applied alike to every method (SPEC §1): ``none`` (the paper's) or
+    ``optimal`` (variance-minimising for REINFORCE / G(PO)MDP, the model's state value
+    ``V_hat(s)`` for the MVG of gamps / ml)."""
     min_ess_ratio: float | None = None
     """Stop when ESS / N of the trajectory weights falls below this (None: never)."""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -90,8 +92,9 @@ def make_config(algo: str, env: str, n_trajectories: int, iterations: int, **ove
     domain = get_domain(env)
     base: dict[str, Any] = {"policy_lr": domain.policy_lr, "policy_betas": tuple(domain.policy_betas)}
     extra = dict(domain.train_defaults())
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
     for key in list(overrides):
-        if key in extra:
+        if key in extra or key not in fields:  # a domain setting (model fit, rollouts, record_bounds, ...)
             value = overrides.pop(key)
             if value is not None:
                 extra[key] = value
@@ -113,6 +116,8 @@ class IterationRecord:
     ess: float | None = None
     fit_loss: float | None = None
     times: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, float] = field(default_factory=dict)
+    """Further per-iteration metrics (the Theorem 3.1 terms when ``record_bounds``)."""
 
 
 def absorbing_mask(batch: TrajectoryBatch) -> torch.Tensor:
@@ -149,6 +154,7 @@ class Loop:
         self.settings = {**self.domain.train_defaults(), **cfg.extra}
         self.model = self.domain.make_model(self.settings) if cfg.algo in ("gamps", "ml") else None
         self.k = 0
+        self.metrics: dict[str, float] = {}
         if state is not None:
             self.load_state(state)
 
@@ -176,6 +182,7 @@ class Loop:
     def gradient(self) -> tuple[torch.Tensor, float, float | None, dict[str, float]]:
         """(gradient, ESS, fit loss, phase times) at the current theta."""
         cfg, batch, policy, times = self.cfg, self.batch, self.policy, {}
+        self.metrics = {}
         t = time.perf_counter()
         lr = log_ratios(policy, batch)  # once per iteration: all importance weights derive from it
         rho_N = trajectory_weights(lr, batch.mask_NT)
@@ -192,7 +199,14 @@ class Loop:
             times["fit"] = _lap(t)
             t = time.perf_counter()
             q_NT = self.domain.q_values(policy, self.model, batch, iteration_generator(self.seed, self.k, 0), self.settings)
+            if cfg.baseline == "optimal":  # the model's state value V_hat(s) (SPEC §1)
+                q_NT = q_NT - self.domain.v_values(policy, self.model, batch, iteration_generator(self.seed, self.k, 3),
+                                                   self.settings)
             times["q"] = _lap(t)
+            if self.settings.get("record_bounds") and self.domain.discrete:
+                t = time.perf_counter()
+                self.metrics = bound_metrics(self.domain, policy, self.model, cfg.q)
+                times["bounds"] = _lap(t)
             t = time.perf_counter()
             coeff = mvg_coefficients(rho_NT, q_NT, batch.mask_NT, self.domain.gamma)
             g = policy.weighted_score_sum(batch.obs_NT, batch.act_NT, coeff)
@@ -229,7 +243,8 @@ class Loop:
                 raise Diverged(f"non-finite policy parameters after iteration {k}")
             self.k = k + 1
         times["total"] = _lap(t0)
-        return IterationRecord(k=k, ret=ret, grad_norm=gnorm, ess=ess_val, fit_loss=fit_loss, times=times), stop
+        return IterationRecord(k=k, ret=ret, grad_norm=gnorm, ess=ess_val, fit_loss=fit_loss, times=times,
+                               metrics=self.metrics), stop
 
     def final(self) -> IterationRecord:
         t0 = time.perf_counter()
@@ -237,6 +252,14 @@ class Loop:
         if not math.isfinite(ret):
             raise Diverged(f"non-finite return of the final policy (iteration {self.k})")
         return IterationRecord(k=self.k, ret=ret, times={"evaluate": _lap(t0)})
+
+
+def bound_metrics(domain: Domain, policy, model, q: float) -> dict[str, float]:
+    """Theorem 3.1 / Proposition A.1 terms of ``model`` at ``policy`` (exact, tabular envs)."""
+    from gamps_cli.bounds import gradient_bounds
+
+    return gradient_bounds(domain.true_transitions(), model.transition_tensor(), domain.rewards(), policy.probs(),
+                           policy.score_table(), domain.initial_distribution(), domain.gamma, q).as_dict()
 
 
 def _lap(t: float) -> float:

@@ -10,6 +10,7 @@ from gamps_cli import pipeline
 from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
 from gamps_cli.cli.fit import experiment_datasets
 from gamps_cli.config import get_experiment
+from gamps_cli.domains import get_domain as get_domain_of
 
 
 @handle_errors
@@ -38,14 +39,17 @@ def evaluate_gradient(
     store = g.store()
     if experiment:
         exp = get_experiment(experiment, g.experiments)
+        from gamps_cli.store import fitted_with
+
         ids = [d.id for d in experiment_datasets(store, exp)]
-        models = store.models(dataset_ids=ids)
+        want = get_domain_of(exp.env).model_settings(exp.extra)  # only the models fitted as the experiment says
+        models = [m for m in store.models(dataset_ids=ids) if fitted_with(m, want)]
     else:
         models = pipeline.select_models(store, model_ids)
     with progress("evaluate", len(models)) as bar:
         made = pipeline.evaluate_models(store, models, force=force, advance=lambda _: bar.advance(bar.task_ids[0]))
     emit_rows([m.as_dict() for m in made], fmt, title="evaluations")
-    if any(not m.env_id.endswith("TwoAreasGridworld-v0") for m in models):
+    if any(not get_domain_of(m.env_id).discrete for m in models):
         from gamps_cli.cli.common import err
 
         err.print("note: accuracy, Q MSE and cosine vs the exact gradient need exact DP (gridworld only); on "

@@ -19,7 +19,9 @@ def fit_model(
     weighting: Annotated[Optional[str], typer.Option("--weighting", "-w", help=f"Model weighting: {' | '.join(WEIGHTINGS)} (default: gamps; with --experiment, each of its weightings).")] = None,
     q: Annotated[Optional[str], typer.Option("--q", help="Order of the score norm in the GAMPS weights (number >= 1 or 'inf') (default: 2, or the experiment's).")] = None,
     env: Annotated[Optional[str], typer.Option("--env", help="Only datasets of this env (checked against explicit ids).")] = None,
-    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Fit every dataset of this experiment (its env, n, policy seed and runs).")] = None,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Fit every dataset of this experiment (its env, n, policy seed, runs and model-fit settings).")] = None,
+    model_fit: Annotated[Optional[str], typer.Option("--model-fit", help="Gridworld: adam (the paper's: Adam, lr 0.01, --model-steps steps from W = 0) or exact (the argmax) (default: the experiment's, else adam on v1, exact on v0).")] = None,
+    model_steps: Annotated[Optional[int], typer.Option("--model-steps", help="Adam steps of --model-fit adam (default 500).")] = None,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
 ) -> None:
     """Fit a transition model per dataset at the behaviour policy, by weighted likelihood.
@@ -37,12 +39,24 @@ def fit_model(
     for w in weightings:
         check_weighting(w)
     qv = parse_q(q if q is not None else (exp.q if exp else 2.0))
+    settings = dict(exp.extra) if exp else {}
+    if model_fit is not None:
+        if model_fit not in ("adam", "exact"):
+            from gamps_cli.errors import InvalidValueError
+
+            raise InvalidValueError(f"--model-fit {model_fit!r} is unknown: use adam or exact")
+        settings["model_fit"] = model_fit
+    if model_steps is not None:
+        from gamps_cli.domains import check_positive
+
+        settings["model_steps"] = check_positive("--model-steps", model_steps)
     store = g.store()
     rows = experiment_datasets(store, exp) if exp else pipeline.select_datasets(store, dataset_ids, env)
     made = []
     for w in weightings:
         with progress(f"fit {w}", len(rows)) as bar:
-            made += pipeline.fit_models(store, rows, weighting=w, q=qv, advance=lambda _: bar.advance(bar.task_ids[0]))
+            made += pipeline.fit_models(store, rows, weighting=w, q=qv, settings=settings,
+                                        advance=lambda _: bar.advance(bar.task_ids[0]))
     emit_rows([m.as_dict() for m in made], fmt, title="models")
 
 
