@@ -41,14 +41,32 @@ def accuracy(model: GridworldEffectModel, batch: TrajectoryBatch) -> float:
     return float((pred == batch.next_obs_NT)[batch.mask_NT].double().mean())
 
 
+BOUND_METRICS = ("grad_error", "bound_thm31", "bound_thm31_corrected", "bound_propA1", "bound_propA1_corrected",
+                 "Z", "R_max", "K", "kl_eta", "kl_delta", "kl_delta_delta")
+"""The Theorem 3.1 / Proposition A.1 terms stored with every gridworld evaluation (and per
+iteration with ``record_bounds``); see :mod:`gamps_cli.bounds`."""
+
+
+def bound_metrics(domain: GridworldDomain, policy: TabularSoftmaxPolicy, model: GridworldEffectModel,
+                  q: float = 2.0) -> dict[str, float]:
+    """The exact error ``||grad J - MVG||_q`` of ``model`` at ``policy`` and its bounds, every term."""
+    from gamps_cli.bounds import gradient_bounds
+
+    terms = gradient_bounds(domain.true_transitions(), model.transition_tensor(), domain.rewards(), policy.probs(),
+                            policy.score_table(), domain.initial_distribution(), domain.gamma, q).as_dict()
+    return {k: terms[k] for k in BOUND_METRICS}
+
+
 def gridworld_metrics(
     domain: GridworldDomain,
     policy: TabularSoftmaxPolicy,
     model: GridworldEffectModel,
     train: TrajectoryBatch,
     validation: TrajectoryBatch | None,
+    q: float = 2.0,
 ) -> dict[str, float]:
-    """All Table 1 metrics of ``model`` at ``policy`` (accuracy and NLL need validation data)."""
+    """All Table 1 metrics of ``model`` at ``policy`` (accuracy and NLL need validation
+    data) and the Theorem 3.1 terms (norms of order ``q``)."""
     pi = policy.probs()
     R = domain.rewards()
     q_true, _ = evaluate_policy(domain.true_transitions(), R, pi, domain.gamma)
@@ -62,6 +80,7 @@ def gridworld_metrics(
         "q_mse": float(((q_model - q_true) ** 2).mean()),
         "cosine_oracle": float(cosine_similarity(g_model, g_oracle)),
         "cosine_exact": float(cosine_similarity(g_model, g_exact)),
+        **bound_metrics(domain, policy, model, q),
     }
     if validation is not None:
         out["accuracy"] = accuracy(model, validation)

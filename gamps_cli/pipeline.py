@@ -149,7 +149,7 @@ def _evaluate_one(store: Store, mo: ModelRow) -> EvaluationRow:
     validation = store.load_dataset(val_row) if val_row else None
     policy = domain.behaviour_policy(ds.policy_seed)
     if isinstance(domain, GridworldDomain):
-        metrics = gridworld_metrics(domain, policy, model, train, validation)
+        metrics = gridworld_metrics(domain, policy, model, train, validation, mo.q)
         config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "references": ["oracle", "exact"],
                   "validation": val_row.id if val_row else None}
     else:

@@ -205,6 +205,8 @@ class Loop:
             times["q"] = _lap(t)
             if self.settings.get("record_bounds") and self.domain.discrete:
                 t = time.perf_counter()
+                from gamps_cli.evaluation import bound_metrics
+
                 self.metrics = bound_metrics(self.domain, policy, self.model, cfg.q)
                 times["bounds"] = _lap(t)
             t = time.perf_counter()
@@ -252,14 +254,6 @@ class Loop:
         if not math.isfinite(ret):
             raise Diverged(f"non-finite return of the final policy (iteration {self.k})")
         return IterationRecord(k=self.k, ret=ret, times={"evaluate": _lap(t0)})
-
-
-def bound_metrics(domain: Domain, policy, model, q: float) -> dict[str, float]:
-    """Theorem 3.1 / Proposition A.1 terms of ``model`` at ``policy`` (exact, tabular envs)."""
-    from gamps_cli.bounds import gradient_bounds
-
-    return gradient_bounds(domain.true_transitions(), model.transition_tensor(), domain.rewards(), policy.probs(),
-                           policy.score_table(), domain.initial_distribution(), domain.gamma, q).as_dict()
 
 
 def _lap(t: float) -> float:
