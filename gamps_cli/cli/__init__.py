@@ -6,6 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from gamps_cli.cli import check as _check
 from gamps_cli.cli import collect as _collect
 from gamps_cli.cli import evaluate as _evaluate
 from gamps_cli.cli import fit as _fit
@@ -55,6 +56,7 @@ app.command("evaluate-gradient")(_evaluate.evaluate_gradient)
 app.command("train")(_train.train)
 app.command("ls")(_ls.ls)
 app.add_typer(_report.app, name="report")
+app.command("check")(_check.check)
 
 
 def main() -> None:
