@@ -35,7 +35,11 @@ Every ``[[expect]]`` has these keys:
     row per gridworld training dataset). The columns are those of
     ``gamps_cli.report.sources``.
 ``experiment`` (optional string)
-    Overrides the file's default experiment.
+    Overrides the file's default experiment. An experiment of ``experiments.toml``
+    selects what ``gamps_cli.report.sources`` gives for it: for runs and iterations the
+    latest finished run of each (config, seed) cell of its training grid; for
+    evaluations and weights its datasets (env, N, behaviour-policy seed, seeds
+    0..runs-1). An unknown name is an error (exit code 2), not "no data".
 ``where`` (optional inline table)
     Equality filters on the source's columns, all of which must hold:
     ``where = { weighting = "gamps", n_trajectories = 10 }``; a list means any of its
@@ -170,6 +174,15 @@ Example::
     better = "gamps"
     from_k = 1
     min_fraction = 0.9
+
+Running it
+==========
+
+``gamps check FILE.toml [--format text|json|csv|markdown] [--bootstrap N]`` prints one
+row per verdict (what, expected, measured, verdict, n, and the rule that decided it);
+``--bootstrap`` overrides the file's resample count. Exit code 0 when no verdict is
+``fails`` or ``no data`` (``inconclusive`` ones are printed but do not fail), 1
+otherwise, 2 on a malformed file or an unknown experiment.
 
 Errors in the file (bad TOML, not UTF-8, unknown or missing keys, wrong types, unknown
 kind/source/op/statistic/rule/direction, duplicate ids) raise ``ConfigError`` with one
