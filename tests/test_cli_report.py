@@ -46,7 +46,9 @@ def test_curves_png_and_csv_match_the_stored_iterations(tmp_path):
     assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 400  # a real picture, one panel per N
     assert img.std() > 0.05  # not blank
     table = pd.read_csv(csv)
-    assert list(table.columns) == ["n_trajectories", "algo", "k", "mean", "std", "runs"]
+    assert list(table.columns) == ["env_id", "n_trajectories", "algo", "k", "mean", "std", "runs", "lo", "hi"]
+    np.testing.assert_allclose(table["lo"], table["mean"] - table["std"], rtol=1e-12)  # the drawn band: ± 1 std
+    np.testing.assert_allclose(table["hi"], table["mean"] + table["std"], rtol=1e-12)
     assert len(table) == 2 * 2 * 4 and (table["runs"] == 2).all()
     # Independent reference: mean and std of the returns read straight from the store.
     store = Store.open(f"sqlite:///{tmp_path / 'g.db'}", tmp_path)

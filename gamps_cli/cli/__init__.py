@@ -9,9 +9,11 @@ import typer
 from gamps_cli.cli import check as _check
 from gamps_cli.cli import collect as _collect
 from gamps_cli.cli import evaluate as _evaluate
+from gamps_cli.cli import export as _export
 from gamps_cli.cli import fit as _fit
 from gamps_cli.cli import ls as _ls
 from gamps_cli.cli import report as _report
+from gamps_cli.cli import show as _show
 from gamps_cli.cli import train as _train
 from gamps_cli.cli.common import Globals
 
@@ -56,6 +58,8 @@ app.command("evaluate-gradient")(_evaluate.evaluate_gradient)
 app.command("train")(_train.train)
 app.command("ls")(_ls.ls)
 app.add_typer(_report.app, name="report")
+app.command("show")(_show.show)
+app.command("export")(_export.export)
 app.command("check")(_check.check)
 
 

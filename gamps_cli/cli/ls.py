@@ -15,21 +15,31 @@ class What(str, Enum):
     models = "models"
     evaluations = "evaluations"
     runs = "runs"
+    experiments = "experiments"
 
 
 @handle_errors
 def ls(
     ctx: typer.Context,
-    what: Annotated[What, typer.Argument(help="datasets, models, evaluations or runs.")] = What.datasets,
+    what: Annotated[What, typer.Argument(help="datasets, models, evaluations, runs or experiments.")] = What.datasets,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
 ) -> None:
-    """List the store's datasets, models, evaluations or runs.
+    """List the store's datasets, models, evaluations or runs, or the named experiments.
 
-    Reads: the database. Writes: nothing. Prints: one row per item with its id and settings.
+    Reads: the database (experiments: also experiments.toml). Writes: nothing. Prints: one
+    row per item with its id and settings; for `experiments`, one row per experiments.toml
+    entry: its env, kind (train: a training grid; models: model fits and evaluations),
+    the grid's cells x seeds (train: algorithms x sizes; models: weightings), how many of
+    its (cell, seed) pairs the store has done (a finished latest run / an evaluated model),
+    how many runs were made under its name, and its description.
 
     Example: gamps ls models --format json
     """
-    store = globals_of(ctx).store()
+    g = globals_of(ctx)
+    store = g.store()
+    if what is What.experiments:
+        emit_rows(experiment_rows(store, g.experiments), fmt, title="experiments")
+        return
     if what is What.datasets:
         rows = [{"id": r.id, "env": r.env_id, "role": r.role, "n_trajectories": r.n_trajectories,
                  "n_transitions": r.n_transitions, "seed": r.seed, "policy_seed": r.policy_seed,
@@ -46,3 +56,30 @@ def ls(
         df = store.evaluations_frame()
         rows = df.to_dict(orient="records") if not df.empty else []
     emit_rows(rows, fmt, title=what.value)
+
+
+def experiment_rows(store, path=None) -> list[dict]:
+    """One row per experiments.toml entry: name, default (whether it is the file's
+    default), env, kind, grid, cells, seeds, done, runs (made under its name), description."""
+    from collections import Counter
+
+    from gamps_cli.config import load_experiments
+    from gamps_cli.report.sources import evaluations_frame, grid_coverage
+
+    exps, default = load_experiments(path)
+    under = Counter(r.experiment for r in store.runs())
+    rows = []
+    for name, exp in exps.items():
+        if exp.algos:
+            cov = grid_coverage(store, exp)
+            kind, cells, seeds, done = "train", len(cov), exp.runs, int(cov["finished"].sum())
+        else:
+            ev = evaluations_frame(store, experiment=exp)
+            if not ev.empty:
+                ev = ev[ev["weighting"].isin(exp.weightings) & ((ev["weighting"] == "ml") | (ev["q"] == exp.q))]
+            kind, cells, seeds = "models", len(exp.weightings), exp.runs
+            done = int(ev[["weighting", "seed"]].drop_duplicates().shape[0]) if not ev.empty else 0
+        rows.append({"name": name, "default": name == default, "env": exp.env, "kind": kind,
+                     "grid": f"{cells} x {seeds}", "cells": cells, "seeds": seeds, "done": done,
+                     "runs": under.get(name, 0), "description": exp.description})
+    return rows

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from enum import Enum
 from typing import Annotated, Optional
 
 import typer
 from rich.table import Table
 
-from gamps_cli.cli.common import globals_of, handle_errors, out, to_strict_json
+from gamps_cli.cli.common import err, globals_of, handle_errors, out, to_strict_json
 from gamps_cli.config import get_experiment
 from gamps_cli.domains import get_domain
 from gamps_cli.errors import NotFoundError
@@ -93,60 +94,305 @@ def _markdown(df) -> str:
     return "\n".join(lines)
 
 
+RunIdsArg = Annotated[Optional[list[int]], typer.Argument(help="Only these run ids (`gamps ls runs`) (default: every run the filters keep).", show_default=False)]
+ExperimentOpt = Annotated[Optional[str], typer.Option("--experiment", "-e", help="Only the (config, seed) grid of this experiments.toml entry, whatever experiment the runs were made under (default: every stored run).")]
+EnvOpt = Annotated[Optional[str], typer.Option("--env", help="Only runs of this env (short name or Gymnasium id).")]
+AlgoOpt = Annotated[Optional[str], typer.Option("--algo", "-a", help="Only this algorithm: gamps | ml | reinforce | gpomdp.")]
+NOpt = Annotated[Optional[int], typer.Option("--n-trajectories", "-n", help="Only runs of this dataset size N.")]
+KOpt = Annotated[Optional[int], typer.Option("--iterations", "-k", help="Only runs of K iterations.")]
+SeedsOpt = Annotated[Optional[int], typer.Option("--seeds", help="Only seeds 0..S-1.")]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunFilters:
+    """Which runs `report curves`, `report summary` and `export` read."""
+
+    run_ids: tuple[int, ...] = ()
+    """Only these run ids (empty: any)."""
+    experiment: str | None = None
+    """Name of an experiments.toml entry: only the latest run of each cell of its grid."""
+    env: str | None = None
+    """Env short name or id."""
+    algo: str | None = None
+    """Algorithm."""
+    n: int | None = None
+    """Dataset size N."""
+    iterations: int | None = None
+    """Number of iterations K."""
+    seeds: int | None = None
+    """Seeds 0..seeds-1."""
+    status: str | None = "finished"
+    """Run status (None: any)."""
+
+    def flags(self) -> str:
+        """The filters as command-line options (for messages)."""
+        parts = [" ".join(map(str, self.run_ids))] if self.run_ids else []
+        for flag, v in (("--experiment", self.experiment), ("--env", self.env), ("--algo", self.algo), ("-n", self.n),
+                        ("-k", self.iterations), ("--seeds", self.seeds)):
+            if v is not None:
+                parts.append(f"{flag} {v}")
+        return " ".join(parts)
+
+    def stem(self) -> str:
+        """A file name for what the filters select: the experiment's name, else "curves"
+        followed by the filters (``curves-gridworld-gamps-n100-k15-s2``; run ids as
+        ``runs-3-5-8``, more than five as ``runs12`` by their count)."""
+        if self.experiment:
+            return self.experiment
+        parts = ["curves"]
+        if self.env:
+            parts.append(self.env.split("/")[-1])
+        parts += [p for p in (self.algo, self.n and f"n{self.n}", self.iterations and f"k{self.iterations}",
+                              self.seeds and f"s{self.seeds}") if p]
+        if self.run_ids:
+            ids = list(self.run_ids)
+            parts.append("runs-" + "-".join(map(str, ids)) if len(ids) <= 5 else f"runs{len(ids)}")
+        return "-".join(parts)
+
+    def select(self, g):
+        """(experiment or None, keyword arguments of :func:`gamps_cli.report.sources.runs_frame`)."""
+        exp = get_experiment(self.experiment, g.experiments) if self.experiment else None
+        return exp, {"experiment": exp, "env": self.env, "algo": self.algo, "n": self.n, "iterations": self.iterations,
+                     "seeds": self.seeds, "run_ids": list(self.run_ids) or None, "status": self.status}
+
+    def nothing(self) -> NotFoundError:
+        """The error for a selection without runs: what was asked, and how to get runs."""
+        what = f"no {self.status + ' ' if self.status else ''}runs"
+        if self.experiment:
+            return NotFoundError(f"{what} of experiment {self.experiment!r} in the store"
+                                 + (f" match {self.flags()}" if self.flags() != f"--experiment {self.experiment}" else "")
+                                 + f": run `gamps train --experiment {self.experiment}` first")
+        if not self.flags():
+            return NotFoundError(f"{what} in the store: run `gamps train` first (e.g. `gamps train --algo gamps --seeds 2`)")
+        return NotFoundError(f"{what} match {self.flags()}: `gamps ls runs` lists the stored runs; "
+                             "drop or change a filter, or train such runs with `gamps train`")
+
+
+def _filters(run_ids, experiment, env, algo, n, iterations, seeds, status: str | None = "finished") -> RunFilters:
+    return RunFilters(run_ids=tuple(run_ids or ()), experiment=experiment, env=env, algo=algo, n=n,
+                      iterations=iterations, seeds=seeds, status=None if status == "all" else status)
+
+
+class Bands(str, Enum):
+    std = "std"
+    bootstrap = "bootstrap"
+
+
+class CurvesFormat(str, Enum):
+    text = "text"
+    csv = "csv"
+    json = "json"
+
+
 @app.command("curves")
 @handle_errors
 def curves_cmd(
     ctx: typer.Context,
-    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Experiment whose (config, seed) grid to draw (default: the file's default).")] = None,
+    run_ids: RunIdsArg = None,
+    experiment: ExperimentOpt = None,
+    env: EnvOpt = None,
+    algo: AlgoOpt = None,
+    n_trajectories: NOpt = None,
+    iterations: KOpt = None,
+    seeds: SeedsOpt = None,
+    bands: Annotated[Bands, typer.Option("--bands", help="Band around each mean: std (± 1 std over runs) or bootstrap (95% bootstrap CI of the mean).")] = Bands.std,
+    n_boot: Annotated[int, typer.Option("--bootstrap", help="Bootstrap resamples for --bands bootstrap.")] = 2000,
     out_dir: Annotated[str, typer.Option("--out", help="Directory for the PNG and CSV files.")] = "figures",
-    algo: Annotated[Optional[str], typer.Option("--algo", "-a", help="Only this algorithm (as for `gamps train`).")] = None,
-    n_trajectories: Annotated[Optional[int], typer.Option("--n-trajectories", "-n", help="Only this dataset size (as for `gamps train`).")] = None,
-    iterations: Annotated[Optional[int], typer.Option("--iterations", "-k", help="Runs of this many iterations (as for `gamps train`).")] = None,
-    seeds: Annotated[Optional[int], typer.Option("--seeds", help="Seeds 0..K-1 (as for `gamps train`).")] = None,
-    fmt: Annotated[TableFormat, typer.Option("--format", help="Also print the curves: text (a summary), csv or json.")] = TableFormat.text,
+    fmt: Annotated[CurvesFormat, typer.Option("--format", help="Also print the curves: text (the last iteration per line), csv or json.")] = CurvesFormat.text,
 ) -> None:
-    """Learning curves (Figure 2 / 3): mean ± std return per iteration, one panel per N.
+    """Learning curves (Figure 2 / 3): mean return per iteration, one panel per (env, N).
 
-    Reads: the runs of the experiment's (config, seed) grid in the store (whatever
-    experiment they were run under). Writes: OUT/<experiment>.png and OUT/<experiment>.csv
-    (n_trajectories, algo, k, mean, std, runs). Prints: the files written and the final
-    mean return per (N, algo).
+    Reads: the finished runs in the store -- every one, or those the run ids and filters
+    keep (--env, --algo, -n, -k, --seeds); with --experiment, the latest run of each
+    (config, seed) cell of its grid, whatever experiment it ran under (the filters then
+    override the grid's values), and a note on stderr lists the grid's cells (algo, N)
+    without finished runs. One line per group of runs with equal env, N, algorithm and
+    any config setting that differs within a panel (e.g. two --policy-lr values).
+    Writes: OUT/NAME.png and OUT/NAME.csv (the group columns, k, mean, std, runs, and
+    lo/hi: the band drawn), NAME = the experiment's name, else "curves" followed by the
+    filters given (e.g. curves-gridworld-gamps-n100). Prints: the files written and the
+    last iteration's mean return per line (csv/json: the whole CSV table).
 
-    Example: gamps report curves --experiment figure2 --out figures
+    Example: gamps report curves --out figs   (after `gamps train --algo gamps --seeds 2`)
     """
-    from pathlib import Path
-
-    from gamps_cli.cli.common import out as console
-    from gamps_cli.cli.train import experiment_specs
     from gamps_cli.report.figures import curves, plot_curves
+    from gamps_cli.report.sources import grid_coverage, iterations_of, runs_frame
+    from gamps_cli.report.summary import group_columns
 
     g = globals_of(ctx)
-    exp = get_experiment(experiment, g.experiments)
+    filt = _filters(run_ids, experiment, env, algo, n_trajectories, iterations, seeds)
+    dest = _out_dir(out_dir)
+    exp, kwargs = filt.select(g)
     store = g.store()
-    specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seeds=seeds)
-    ids = [r.id for sp in specs for r in store.find_runs(sp.cfg.hash(), sp.seed)[-1:] if r.status == "finished"]
-    if not ids:
-        raise NotFoundError(f"no finished runs of experiment {exp.name!r} in the store: run `gamps train --experiment {exp.name}` first")
-    agg = curves(store.iterations_frame(ids))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    png, csv = out / f"{exp.name}.png", out / f"{exp.name}.csv"
-    fig = plot_curves(agg, title=exp.name)
+    runs = runs_frame(store, **kwargs)
+    its = iterations_of(store, runs)
+    if its.empty:
+        raise filt.nothing()
+    if exp is not None:
+        cov = grid_coverage(store, exp, algo=algo, n=n_trajectories, iterations=iterations, seeds=seeds)
+        missing = cov[cov["finished"] == 0]
+        partial = cov[(cov["finished"] > 0) & (cov["finished"] < cov["seeds"])]
+        if len(missing):
+            cells = ", ".join(f"{r.algo} N = {r.n_trajectories}" for r in missing.itertuples())
+            err.print(f"note: {len(missing)} of the {len(cov)} cells (algo, N) of experiment {exp.name!r} have no finished "
+                      f"runs yet: {cells} (`gamps train --experiment {exp.name}` runs them)", markup=False, highlight=False)
+        if len(partial):
+            cells = ", ".join(f"{r.algo} N = {r.n_trajectories} ({r.finished} of {r.seeds} seeds)" for r in partial.itertuples())
+            err.print(f"note: partly run cells: {cells}", markup=False, highlight=False)
+    by = group_columns(runs)
+    agg = curves(its, by, bands=bands.value, n_boot=n_boot)
+    name = filt.stem()
+    png, csv = dest / f"{name}.png", dest / f"{name}.csv"
+    fig = plot_curves(agg, title=f"experiment {exp.name}" if exp else "all stored runs", bands=bands.value)
+    dest.mkdir(parents=True, exist_ok=True)
     _save_atomic(lambda p: fig.savefig(p, dpi=120), png)
     _save_atomic(lambda p: agg.to_csv(p, index=False), csv)
-    if fmt is TableFormat.csv:
+    if fmt is CurvesFormat.csv:
         agg.to_csv(sys.stdout, index=False)
-    elif fmt is TableFormat.json:
+    elif fmt is CurvesFormat.json:
         sys.stdout.write(to_strict_json(agg.to_dict(orient="records")) + "\n")
     else:
-        last = agg.sort_values("k").groupby(["n_trajectories", "algo"]).tail(1)
-        t = Table(title=f"{exp.name}: return at the last iteration (mean ± std)")
-        for c in ("N", "algo", "k", "return", "runs"):
+        from gamps_cli.report.figures import env_name
+
+        last = agg.sort_values("k").groupby(by, dropna=False, sort=False).tail(1)
+        extra = [c for c in by if c not in ("env_id", "n_trajectories", "algo")]
+        band = "band (mean ± std)" if bands is Bands.std else "band (95% bootstrap CI)"
+        t = Table(title=f"{exp.name if exp else 'all stored runs'}: return at the last iteration")
+        for c in ("env", "N", "algo", *extra, "k", "mean return", band, "runs"):
             t.add_column(c)
-        for _, r in last.sort_values(["n_trajectories", "algo"]).iterrows():
-            t.add_row(str(r["n_trajectories"]), r["algo"], str(r["k"]), f"{r['mean']:.3f} ± {r['std']:.3f}", str(r["runs"]))
-        console.print(t)
-        console.print(f"wrote {png} and {csv}", highlight=False)
+        for _, r in _sort(last, by).iterrows():
+            t.add_row(env_name(r["env_id"]), str(r["n_trajectories"]), r["algo"], *[str(r[c]) for c in extra], str(r["k"]),
+                      f"{r['mean']:.3f}", f"[{r['lo']:.3f}, {r['hi']:.3f}]", str(r["runs"]))
+        out.print(t)
+        out.print(f"wrote {png} and {csv}", highlight=False)
+
+
+def _sort(df, by):
+    from gamps_cli.report.summary import sort_groups
+
+    return sort_groups(df, by)
+
+
+def _out_dir(path: str):
+    from pathlib import Path
+
+    from gamps_cli.errors import InvalidValueError
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InvalidValueError(f"--out {path} is a file, not a directory: name a directory for the PNG and CSV files")
+    return out
+
+
+class Metric(str, Enum):
+    final_return = "final_return"
+    best_return = "best_return"
+
+
+@app.command("summary")
+@handle_errors
+def summary_cmd(
+    ctx: typer.Context,
+    run_ids: RunIdsArg = None,
+    experiment: ExperimentOpt = None,
+    env: EnvOpt = None,
+    algo: AlgoOpt = None,
+    n_trajectories: NOpt = None,
+    iterations: KOpt = None,
+    seeds: SeedsOpt = None,
+    metrics: Annotated[Optional[list[Metric]], typer.Option("--metric", help="final_return (at the last iteration) and/or best_return (best over iterations); repeat for both (default: both).")] = None,
+    n_boot: Annotated[int, typer.Option("--bootstrap", help="Bootstrap resamples of the CIs.")] = 2000,
+    fmt: Annotated[TableFormat, typer.Option("--format", help="text (two rich tables), csv (one long table with a `table` column), json ({summary, improvement}) or markdown.")] = TableFormat.text,
+) -> None:
+    """Final and best returns per group of runs with CIs, and which algorithm beats which.
+
+    Reads: the finished runs the run ids and filters keep (as `report curves`), grouped by
+    env, N, algorithm and any config setting that differs within an (env, N). Writes:
+    nothing. Prints: (1) per group and metric the runs n, mean, std, 95% Student-t CI,
+    95% bootstrap CIs of the mean and of the interquartile mean (IQM); (2) per (env, N)
+    and ordered pair of algorithms (X, Y) the probability of improvement P(X > Y) (+ half
+    the ties) over pairs of runs, with its 95% stratified bootstrap CI. Same numbers for
+    the same --bootstrap (resamples seeded with 0).
+
+    Example: gamps report summary --env gridworld -n 100 --format markdown
+    """
+    import pandas as pd
+
+    from gamps_cli.report.sources import runs_frame
+    from gamps_cli.report.summary import group_columns, improvement_frame, summary_frame
+
+    g = globals_of(ctx)
+    filt = _filters(run_ids, experiment, env, algo, n_trajectories, iterations, seeds)
+    if n_boot <= 0:
+        from gamps_cli.errors import InvalidValueError
+
+        raise InvalidValueError(f"--bootstrap must be a positive integer, got {n_boot}")
+    _, kwargs = filt.select(g)
+    runs = runs_frame(g.store(), **kwargs)
+    if runs.empty:
+        raise filt.nothing()
+    names = [m.value for m in metrics] if metrics else [m.value for m in Metric]
+    by = group_columns(runs)
+    summ = summary_frame(runs, by, names, n_boot=n_boot)
+    imp = pd.concat([improvement_frame(runs, by, m, n_boot=n_boot) for m in names], ignore_index=True)
+    if fmt is TableFormat.json:
+        sys.stdout.write(to_strict_json({"summary": summ.to_dict(orient="records"),
+                                         "improvement": imp.to_dict(orient="records")}) + "\n")
+    elif fmt is TableFormat.csv:
+        pd.concat([summ.assign(table="summary"), imp.assign(table="improvement")], ignore_index=True)[
+            ["table", *dict.fromkeys([*summ.columns, *imp.columns])]].to_csv(sys.stdout, index=False)
+    else:
+        s_view, i_view = _summary_views(summ, imp, by)
+        if fmt is TableFormat.markdown:
+            sys.stdout.write("Summary over runs (95% CIs)\n\n" + _markdown(s_view) + "\n\n"
+                             "Probability of improvement P(X > Y) (95% stratified bootstrap CI)\n\n"
+                             + (_markdown(i_view) if len(i_view) else "(one algorithm per group: nothing to compare)") + "\n")
+        else:
+            for title, view in (("Summary over runs (95% CIs)", s_view),
+                                ("Probability of improvement P(X > Y) (95% stratified bootstrap CI)", i_view)):
+                t = Table(title=title)
+                for c in view.columns:
+                    t.add_column(str(c))
+                for row in view.itertuples(index=False):
+                    t.add_row(*map(str, row))
+                if len(view) or title.startswith("Summary"):
+                    out.print(t)
+                else:
+                    out.print(f"{title}: one algorithm per group, nothing to compare", highlight=False)
+
+
+def _summary_views(summ, imp, by):
+    """The two tables with readable cells (env short names, 3 decimals, CIs as [lo, hi])."""
+    import pandas as pd
+
+    from gamps_cli.report.figures import env_name
+
+    def ci(lo, hi):
+        return "-" if pd.isna(lo) else f"[{lo:.3f}, {hi:.3f}]"
+
+    def group(df, cols):
+        out = pd.DataFrame({"env": df["env_id"].map(env_name), "N": df["n_trajectories"]})
+        for c in cols:
+            if c not in ("env_id", "n_trajectories"):
+                out[c] = df[c].map(str)
+        return out
+
+    s = group(summ, by)
+    s["metric"] = summ["metric"]
+    s["runs"] = summ["n"]
+    s["mean"] = summ["mean"].map(lambda v: f"{v:.3f}")
+    s["std"] = summ["std"].map(lambda v: "-" if pd.isna(v) else f"{v:.3f}")
+    s["t 95% CI"] = [ci(a, b) for a, b in zip(summ["t_lo"], summ["t_hi"])]
+    s["bootstrap 95% CI"] = [ci(a, b) for a, b in zip(summ["boot_mean_lo"], summ["boot_mean_hi"])]
+    s["IQM"] = summ["iqm"].map(lambda v: f"{v:.3f}")
+    s["IQM bootstrap 95% CI"] = [ci(a, b) for a, b in zip(summ["boot_iqm_lo"], summ["boot_iqm_hi"])]
+    i = group(imp, [c for c in by if c != "algo"])
+    i["metric"] = imp["metric"]
+    i["X"], i["Y"] = imp["x"], imp["y"]
+    i["P(X > Y)"] = imp["poi"].map(lambda v: f"{v:.3f}")
+    i["95% CI"] = [ci(a, b) for a, b in zip(imp["poi_lo"], imp["poi_hi"])]
+    i["runs X"], i["runs Y"] = imp["n_x"], imp["n_y"]
+    return s, i
 
 
 @app.command("weights")

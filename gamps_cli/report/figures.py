@@ -19,39 +19,142 @@ ALGO_COLOURS = {"gamps": "tab:red", "ml": "tab:blue", "reinforce": "tab:green", 
 ALGO_LABELS = {"gamps": "GAMPS", "ml": "ML", "reinforce": "REINFORCE", "gpomdp": "G(PO)MDP"}
 
 
-def curves(iterations: pd.DataFrame) -> pd.DataFrame:
-    """Mean and standard deviation of the return per (N, algo, k) over runs."""
+CURVE_BANDS = ("std", "bootstrap")
+"""Bands of :func:`curves`: mean ± std over runs, or the bootstrap CI of the mean."""
+RETURN_LABEL = "discounted return (true env)"
+ITERATION_LABEL = "iteration k"
+_STAT_COLUMNS = ("k", "mean", "std", "runs", "lo", "hi")
+
+
+def curves(iterations: pd.DataFrame, by: list[str] | None = None, *, bands: str = "std", n_boot: int = 2000,
+           confidence: float = 0.95, seed: int = 0) -> pd.DataFrame:
+    """Per line (a group of ``by``; default env_id, n_trajectories, algo, those present)
+    and iteration k: ``mean``, ``std`` (ddof 1; 0 for one run) and ``runs`` of the return
+    over runs, and the band drawn, ``lo``/``hi``: mean ± std (``bands="std"``) or the
+    percentile bootstrap CI of the mean over runs (``bands="bootstrap"``: ``n_boot``
+    resamples of the runs from ``seed``, shared by every k of a line; the same resamples,
+    hence the same interval, as :func:`gamps_cli.report.stats.bootstrap_ci` per k).
+    ``iterations``: :func:`gamps_cli.report.sources.iterations_frame` (run_id, k, return)."""
+    from gamps_cli.errors import InvalidValueError
+
+    if bands not in CURVE_BANDS:
+        raise InvalidValueError(f"unknown band {bands!r}: use one of {', '.join(CURVE_BANDS)}")
+    by = list(by) if by else [c for c in ("env_id", "n_trajectories", "algo") if c in iterations.columns]
+    cols = by + list(_STAT_COLUMNS)
     if iterations.empty:
-        return pd.DataFrame(columns=["n_trajectories", "algo", "k", "mean", "std", "runs"])
-    g = iterations.groupby(["n_trajectories", "algo", "k"])["return"]
+        return pd.DataFrame(columns=cols)
+    g = iterations.groupby(by + ["k"], dropna=False, sort=True)["return"]
     out = pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=1).fillna(0.0), "runs": g.count()}).reset_index()
-    return out
+    if bands == "std":
+        out["lo"], out["hi"] = out["mean"] - out["std"], out["mean"] + out["std"]
+        return out[cols]
+    parts = []
+    for _, grp in iterations.groupby(by, dropna=False, sort=False):
+        r_NK = grp.pivot_table(index="run_id", columns="k", values="return", aggfunc="first", dropna=False)
+        lo, hi = _bootstrap_mean_band(r_NK.to_numpy(dtype=float), n_boot, confidence, seed)
+        parts.append(pd.DataFrame({**{c: [grp[c].iloc[0]] * len(lo) for c in by}, "k": r_NK.columns, "lo": lo, "hi": hi}))
+    band = pd.concat(parts, ignore_index=True)
+    return out.merge(band, on=by + ["k"], how="left")[cols]
 
 
-def plot_curves(agg: pd.DataFrame, title: str = "") -> Figure:
-    """One panel per dataset size N; a mean ± std band per algorithm."""
-    sizes = sorted(agg["n_trajectories"].unique())
-    ncols = 2 if len(sizes) == 4 else max(len(sizes), 1)
-    nrows = -(-max(len(sizes), 1) // ncols)
-    fig = Figure(figsize=(4.6 * ncols, 3.6 * nrows), layout="constrained")
-    axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True).reshape(-1)
-    for ax, n in zip(axes, sizes):
-        sub = agg[agg["n_trajectories"] == n]
-        for algo in [a for a in ALGO_COLOURS if a in set(sub["algo"])] + sorted(set(sub["algo"]) - set(ALGO_COLOURS)):
-            c = sub[sub["algo"] == algo].sort_values("k")
+def _bootstrap_mean_band(r_NK, n_boot: int, confidence: float, seed: int):
+    """Percentile bootstrap CI of the mean over the rows (runs) of ``r_NK`` for every
+    column (k) at once: one matrix of resample counts times the returns. A column with
+    missing values (runs that stopped early) is resampled over its own runs by
+    :func:`gamps_cli.report.stats.bootstrap_ci`."""
+    import numpy as np
+
+    from gamps_cli.report.stats import bootstrap_ci
+
+    n, K = r_NK.shape
+    lo, hi = np.full(K, np.nan), np.full(K, np.nan)
+    complete = np.isfinite(r_NK).all(axis=0)
+    if n >= 2 and complete.any():
+        x = r_NK[:, complete]
+        idx_BN = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))  # stats.bootstrap_ci's draws
+        counts_BN = np.bincount((np.arange(n_boot)[:, None] * n + idx_BN).ravel(), minlength=n_boot * n).reshape(n_boot, n)
+        means_BK = counts_BN @ x / n
+        qlo, qhi = np.percentile(means_BK, [50.0 * (1 - confidence), 50.0 * (1 + confidence)], axis=0)
+        constant = (x == x[0]).all(axis=0)  # a collapsed interval, exactly
+        lo[complete], hi[complete] = np.where(constant, x[0], qlo), np.where(constant, x[0], qhi)
+    for j in np.flatnonzero(~complete):
+        lo[j], hi[j] = bootstrap_ci(r_NK[:, j], "mean", n_boot=n_boot, confidence=confidence, seed=seed)
+    return lo, hi
+
+
+def env_name(env_id: str) -> str:
+    """The short name of an env id (the id itself if no domain answers to it)."""
+    from gamps_cli.domains import get_domain
+    from gamps_cli.errors import UnknownEnvError
+
+    try:
+        return get_domain(env_id).name
+    except UnknownEnvError:
+        return str(env_id)
+
+
+def line_label(line: dict, runs: pd.Series) -> str:
+    """``GAMPS, policy_lr = 0.1 (20 runs)``: the algorithm, the other settings of the line
+    and its number of runs (a range if runs stopped early)."""
+    algo = line.get("algo")
+    parts = [ALGO_LABELS.get(algo, str(algo))] if "algo" in line else []
+    parts += [f"{c} = {v}" for c, v in line.items() if c != "algo"]
+    lo, hi = int(runs.min()), int(runs.max())
+    count = f"{hi} run{'s' if hi != 1 else ''}" if lo == hi else f"{lo}-{hi} runs"
+    return f"{', '.join(parts) or 'all'} ({count})"
+
+
+def plot_curves(agg: pd.DataFrame, title: str = "", *, bands: str = "std", confidence: float = 0.95) -> Figure:
+    """One panel per (env, N), titled "env, N = ..."; per line of :func:`curves` (an
+    algorithm and the settings that set it apart) its mean return per iteration and the
+    band lo/hi, labelled with its number of runs. The figure's title names ``title``
+    (the experiment, or "all stored runs"), the envs and what the bands are."""
+    from matplotlib.ticker import MaxNLocator
+
+    from gamps_cli.train import ALGOS
+
+    panel_cols = [c for c in ("env_id", "n_trajectories") if c in agg.columns]
+    line_cols = [c for c in agg.columns if c not in panel_cols and c not in _STAT_COLUMNS]
+    panels = list(agg[panel_cols].drop_duplicates().sort_values(panel_cols).itertuples(index=False)) if panel_cols else [()]
+    envs = list(dict.fromkeys(env_name(e) for e in agg["env_id"])) if "env_id" in agg.columns else []
+    ncols = 2 if len(panels) == 4 else max(min(len(panels), 3), 1)
+    nrows = -(-max(len(panels), 1) // ncols)
+    fig = Figure(figsize=(5.0 * ncols, 3.9 * nrows), layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharey=len(envs) <= 1).reshape(-1)
+    order = {a: i for i, a in enumerate(ALGOS)}
+    for ax, key in zip(axes, panels):
+        sel = pd.Series(True, index=agg.index)
+        for c, v in zip(panel_cols, key):
+            sel &= agg[c] == v
+        sub = agg[sel]
+        lines = [(dict(zip(line_cols, k if isinstance(k, tuple) else (k,))), grp)
+                 for k, grp in sub.groupby(line_cols, dropna=False, sort=False)] if line_cols else [({}, sub)]
+        lines.sort(key=lambda lg: (order.get(lg[0].get("algo"), len(order)), str(lg[0].get("algo")),
+                                   [str(v) for v in lg[0].values()]))
+        seen: dict[str, int] = {}
+        for line, grp in lines:
+            c = grp.sort_values("k")
+            algo = line.get("algo")
+            repeat = seen[algo] = seen.get(algo, -1) + 1
             colour = ALGO_COLOURS.get(algo)
-            runs = int(c["runs"].max())
-            ax.plot(c["k"], c["mean"], color=colour, label=f"{ALGO_LABELS.get(algo, algo)} ({runs} runs)")
-            ax.fill_between(c["k"], c["mean"] - c["std"], c["mean"] + c["std"], color=colour, alpha=0.2, linewidth=0)
-        ax.set_title(f"N = {n}")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel("average return")
+            style = ("-", "--", ":", "-.")[repeat % 4]
+            drawn = ax.plot(c["k"], c["mean"], color=colour, linestyle=style, label=line_label(line, c["runs"]))
+            lo, hi = (c["lo"], c["hi"]) if "lo" in c else (c["mean"] - c["std"], c["mean"] + c["std"])
+            ax.fill_between(c["k"], lo, hi, color=drawn[0].get_color(), alpha=0.18, linewidth=0)
+        named = dict(zip(panel_cols, key))
+        head = [env_name(named["env_id"])] if "env_id" in named else []
+        head += [f"N = {named['n_trajectories']}"] if "n_trajectories" in named else []
+        ax.set_title(", ".join(head))
+        ax.set_xlabel(ITERATION_LABEL)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_ylabel(RETURN_LABEL)
         ax.grid(alpha=0.3)
-    for ax in axes[len(sizes):]:
+        ax.legend(loc="lower right", fontsize="small")
+    for ax in axes[len(panels):]:
         ax.set_visible(False)
-    axes[0].legend(loc="lower right", fontsize="small")
-    if title:
-        fig.suptitle(title)
+    band = "± 1 std over runs" if bands == "std" else f"{confidence:.0%} bootstrap CI of the mean"
+    fig.suptitle(f"{title or 'all stored runs'} — {', '.join(envs) or 'env unknown'}\n"
+                 f"lines: mean return over runs; bands: {band}", fontsize="medium")
     return fig
 
 

@@ -250,7 +250,11 @@ def iterations_frame(store, **filters) -> pd.DataFrame:
     run's columns, then k, return, grad_norm, ess, ess_ratio (ESS / N), fit_loss, the
     ``time_*`` phase times and the iteration's ``metrics`` flattened (``metrics_`` on a
     name collision)."""
-    runs = runs_frame(store, **filters)
+    return iterations_of(store, runs_frame(store, **filters))
+
+
+def iterations_of(store, runs: pd.DataFrame) -> pd.DataFrame:
+    """:func:`iterations_frame` of the runs of a :func:`runs_frame` (not read again)."""
     if runs.empty:
         return pd.DataFrame(columns=list(runs.columns) + list(ITERATION_COLUMNS))
     its = _iteration_records(store, runs["run_id"].tolist(), with_details=True)
