@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 GAMPS  := $(BIN)/gamps
 
-.PHONY: install test test-slow table1 figure2 figure1 figure3-minigolf bench bench-quick clean
+.PHONY: install test test-slow table1 figure2 figure1 figure3-minigolf bench bench-quick regression reproduce clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,27 @@ table1: $(STAMP)  ## reproduce Table 1 stage by stage into ./gamps-results
 	$(GAMPS) evaluate-gradient --experiment table1
 	$(GAMPS) report table1 --experiment table1
 	$(GAMPS) report table1 --experiment table1 --format markdown > gamps-results/table1.md
+
+REG := $(GAMPS) --home gamps-results/regression
+regression: $(STAMP)  ## a small, fast regression experiment into gamps-results/regression, then `gamps check checks/regression.toml`
+	$(REG) collect --experiment regression-table1
+	$(REG) fit-model --experiment regression-table1
+	$(REG) evaluate-gradient --experiment regression-table1
+	$(REG) train --experiment regression-gridworld --workers 2
+	$(REG) train --experiment regression-minigolf --workers 2
+	$(REG) check checks/regression.toml
+
+RES := $(GAMPS) --home gamps-results/reproduce
+reproduce: $(STAMP)  ## every experiment the paper's claims need (resumable: rerun after a stop), then `gamps check checks/paper-claims.toml`
+	for e in table1 table1-exact; do $(RES) collect --experiment $$e && $(RES) fit-model --experiment $$e && $(RES) evaluate-gradient --experiment $$e || exit 1; done
+	$(RES) collect --experiment figure1
+	for e in figure2 figure2-baselines figure2-exact theorem31 figure3-minigolf figure3-minigolf-baselines figure3-minigolf-ess figure3-minigolf-30; do \
+	  $(RES) train --experiment $$e --workers 2 || $(RES) train --experiment $$e --workers 2 --resume || exit 1; done
+	for e in figure2 figure2-baselines figure2-exact figure3-minigolf figure3-minigolf-baselines figure3-minigolf-ess figure3-minigolf-30; do \
+	  $(RES) report curves --experiment $$e --out figures || exit 1; done
+	$(RES) report weights --n 1000 --out figures
+	$(RES) check checks/paper-claims.toml --format markdown > gamps-results/reproduce/claims.md; \
+	  status=$$?; cat gamps-results/reproduce/claims.md; exit $$(( status > 1 ? status : 0 ))
 
 figure2: $(STAMP)  ## regenerate Figure 2 from scratch (fresh store under gamps-results/figure2)
 	rm -rf gamps-results/figure2
