@@ -454,3 +454,4 @@ def _save_atomic(write, path) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+app.command("html")(__import__("gamps_cli.cli.report_html", fromlist=["html"]).html)

@@ -1,0 +1,273 @@
+"""`gamps report html`: one self-contained HTML page of an experiment's results."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from gamps_cli.cli.common import globals_of, handle_errors
+
+CHECK_COLUMNS = ("verdict", "what", "quote", "expected", "measured", "n", "rule")
+RUN_COLUMNS = {"run_id": "id", "algo": "algo", "env_id": "env", "n_trajectories": "N", "seed": "seed",
+               "status": "status", "reason": "reason", "iterations_done": "iterations", "config_hash": "config hash",
+               "code_version": "code version", "package_versions": "package versions",
+               "created_at": "created (UTC)", "finished_at": "finished (UTC)"}
+"""runs_frame column -> heading of the runs table in "Runs and provenance"."""
+METRICS = {"final_return": "final return", "best_return": "best return"}
+"""Run-level returns of the summary table, and their headings."""
+HEADINGS = {"env_id": "env", "n_trajectories": "N"}
+FOLD_ROWS = 12
+"""Tables longer than this are folded into a <details> element."""
+
+
+@handle_errors
+def html(
+    ctx: typer.Context,
+    out_dir: Annotated[Path, typer.Option("--out", help="Directory of the HTML file (created if missing).", file_okay=False)],
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Only this experiments.toml entry's grid (default: everything in the store).")] = None,
+    checks: Annotated[Optional[list[Path]], typer.Option("--checks", help="A check file (TOML, as for `gamps check`) whose verdicts to show; repeat for several.", exists=True, dir_okay=False, readable=True)] = None,
+) -> None:
+    """One self-contained HTML page: Table 1, learning curves, check verdicts, runs and provenance.
+
+    Reads: the store (gridworld evaluations, training runs and their iterations), the
+    experiment's entry of experiments.toml and each --checks file. Writes:
+    OUT/<experiment>.html (OUT/report.html without --experiment), through a temporary
+    file and a rename; figures are embedded, nothing is loaded from elsewhere, no script
+    runs, so it opens offline in any browser. Prints: the path of the page.
+
+    Example: gamps report html --experiment figure2 --checks checks/figure2.toml --out reports
+    """
+    import datetime as dt
+
+    from gamps_cli.config import get_experiment
+    from gamps_cli.report.html import render_page
+    from gamps_cli.store import atomic_write_bytes
+
+    g = globals_of(ctx)
+    exp = get_experiment(experiment, g.experiments) if experiment else None
+    store = g.store()
+    sections = [s for s in (_table1_section(store, exp), _curves_section(store, exp)) if s is not None]
+    if checks:
+        sections.append(_checks_section(store, checks, g.experiments))
+    sections.append(_runs_section(store, exp, g.experiments))
+    now = dt.datetime.now(dt.timezone.utc)
+    title = f"gamps — {exp.name}" if exp else "gamps — results"
+    page = render_page(title, sections, generated=_generated_line(store, now, exp),
+                       provenance=_page_provenance(store, g.experiments, checks or [], now))
+    name = re.sub(r"[^\w.-]+", "_", exp.name) if exp else "report"
+    path = out_dir / f"{name}.html"
+    atomic_write_bytes(path, page.encode("utf-8"))
+    typer.echo(str(path))
+
+
+# -- sections ------------------------------------------------------------------------
+
+
+def _table1_section(store, exp):
+    """Table 1 (mean ± 95% CI per method) when the store holds matching gridworld evaluations."""
+    import pandas as pd
+
+    from gamps_cli.domains import get_domain
+    from gamps_cli.report.html import Section, Table
+    from gamps_cli.report.sources import evaluations_frame
+    from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame
+
+    if exp is not None and get_domain(exp.env).env_id != get_domain("gridworld").env_id:
+        return None
+    evals = evaluations_frame(store, experiment=exp, env="gridworld")
+    if evals.empty:
+        return None
+    long = table1_frame(evals)
+    frame = pd.DataFrame({"method": long["method"], "N": long["n_trajectories"], "q": long["q"],
+                          "metric": long["metric"].map(METRIC_LABELS),
+                          "measured (mean ± 95% CI)": [fmt_ci(m, h) for m, h in zip(long["mean"], long["ci95"])],
+                          "paper": [fmt_ci(m, h) for m, h in zip(long["paper_mean"], long["paper_ci95"])],
+                          "runs": long["runs"]})
+    text = ("Model accuracy on held-out transitions, Q mean squared error and cosine between the model-based "
+            "gradient and the oracle (true-Q) / exact gradient, per method: mean ± 95% Student-t CI over runs, "
+            "beside the paper's values.")
+    return Section(title="Table 1", text=text, tables=(Table(title="Two-areas gridworld: ML vs GAMPS models", frame=frame),))
+
+
+def _curves_section(store, exp):
+    """Learning curves: one figure per env (one panel per N), and the final/best return per group."""
+    from gamps_cli.report.figures import curves, plot_curves
+    from gamps_cli.report.html import Figure, Section, Table, figure_png
+    from gamps_cli.report.sources import grid_coverage, iterations_frame, runs_frame
+
+    its = iterations_frame(store, experiment=exp)
+    runs = runs_frame(store, experiment=exp)
+    figures = []
+    for env_id, sub in its.groupby("env_id", sort=True) if not its.empty else ():
+        label = exp.name if exp else env_id
+        fig = plot_curves(curves(sub), title=label)
+        figures.append(Figure(title=f"Return per iteration — {label}", png=figure_png(fig),
+                              caption="Mean ± one standard deviation over runs, one panel per dataset size N."))
+    parts = []
+    if exp is not None:
+        parts.append(exp.description)
+        cov = grid_coverage(store, exp)
+        parts.append(f"{int(cov['finished'].sum())} of {int(cov['seeds'].sum())} runs of the experiment's "
+                     f"(config, seed) grid are finished in the store.")
+    if runs.empty:
+        parts.append(f"Run `gamps train{f' --experiment {exp.name}' if exp else ''}` to fill this section.")
+    tables = () if runs.empty else _summary_tables(runs, several_envs=exp is None)
+    return Section(title="Learning curves", text="\n\n".join(p for p in parts if p), figures=tuple(figures), tables=tables)
+
+
+def _summary_tables(runs, *, several_envs: bool):
+    """Per group of runs: final and best return (mean with its 95% t CI, IQM with its
+    bootstrap CI); per pair of algorithms: the probability that one's final return beats
+    the other's."""
+    import pandas as pd
+
+    from gamps_cli.report.html import Table
+    from gamps_cli.report.summary import group_columns, improvement_frame, summary_frame
+
+    by = group_columns(runs)
+    summary = summary_frame(runs, by, metrics=tuple(METRICS))
+    keys = [c for c in by if several_envs or c != "env_id"]
+    rows = [{**{c: r[c] for c in keys}, "metric": METRICS[r["metric"]], "runs": r["n"],
+             "mean [95% t CI]": _interval(r["mean"], r["t_lo"], r["t_hi"]),
+             "IQM [95% bootstrap CI]": _interval(r["iqm"], r["boot_iqm_lo"], r["boot_iqm_hi"])}
+            for _, r in summary.iterrows()]
+    table = pd.DataFrame(rows).rename(columns=HEADINGS)
+    poi = improvement_frame(runs, by, "final_return")
+    poi = pd.DataFrame({**{HEADINGS.get(c, c): poi[c] for c in by if c != "algo" and (several_envs or c != "env_id")},
+                        "algorithm X": poi["x"], "algorithm Y": poi["y"],
+                        "P(X > Y) [95% bootstrap CI]": [_interval(p, lo, hi, 2) for p, lo, hi in zip(poi["poi"], poi["poi_lo"], poi["poi_hi"])],
+                        "runs X, Y": [f"{a}, {b}" for a, b in zip(poi["n_x"], poi["n_y"])]})
+    return (Table(title="Final and best return per group", frame=table,
+                  caption="Over the finished runs: final = return at the last iteration, best = highest return over the iterations."),
+            Table(title="Probability of improvement (final return)", frame=poi, collapsed=len(poi) > FOLD_ROWS,
+                  caption="P(X > Y) + ½ P(X = Y) over pairs of runs of the same group, with a stratified bootstrap CI."))
+
+
+def _interval(est: float, lo: float, hi: float, digits: int = 3) -> str:
+    import math
+
+    if math.isnan(est):
+        return "–"
+    if math.isnan(lo) or math.isnan(hi):
+        return f"{est:.{digits}f}"
+    return f"{est:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _checks_section(store, files, experiments_file):
+    """One verdict table per check file."""
+    import pandas as pd
+
+    from gamps_cli.checks import VERDICTS, evaluate, load_check_file
+    from gamps_cli.config import get_experiment
+    from gamps_cli.report import sources
+    from gamps_cli.report.html import Section, Table
+
+    def load(source, exp_name):
+        return sources.load(store, source, get_experiment(exp_name, experiments_file) if exp_name else None)
+
+    tables, counts = [], {}
+    for path in files:
+        check = load_check_file(path)
+        verdicts = evaluate(check, load)
+        frame = pd.DataFrame([{c: getattr(v, c) if getattr(v, c) is not None else "" for c in CHECK_COLUMNS}
+                              for v in verdicts], columns=list(CHECK_COLUMNS))
+        for v in verdicts:
+            counts[v.verdict] = counts.get(v.verdict, 0) + 1
+        tables.append(Table(title=check.title or Path(path).name, frame=frame, caption=str(path)))
+    summary = ", ".join(f"{counts[k]} {k}" for k in VERDICTS if k in counts)
+    text = f"Expectations about the stored results, checked against them: {summary or 'no expectations'}."
+    return Section(title="Checks", text=text, tables=tuple(tables))
+
+
+def _runs_section(store, exp, experiments_file):
+    """One row per run (any status) with its provenance, and the experiment's settings."""
+    import pandas as pd
+
+    from gamps_cli.config import load_experiments
+    from gamps_cli.report.html import Section, Table
+    from gamps_cli.report.sources import runs_frame
+
+    runs = runs_frame(store, experiment=exp, status="all")
+    caption = ""
+    if not runs.empty:
+        versions = {r.id: _versions(r.package_versions) for r in store.runs()}
+        runs = runs.assign(package_versions=runs["run_id"].map(versions), config_hash=runs["config_hash"].str[:12],
+                           created_at=_when(runs["created_at"]), finished_at=_when(runs["finished_at"]))
+        cols = [c for c in RUN_COLUMNS if c != "reason" or (runs["reason"].fillna("") != "").any()]
+        said = []
+        for col, label in (("env_id", "Env"), ("package_versions", "Package versions")):
+            if runs[col].nunique() == 1:  # the usual case: said once, not on every row
+                said.append(f"{label} of every run: {runs[col].iloc[0]}.")
+                cols.remove(col)
+        caption = " ".join(said)
+        runs = runs[cols].rename(columns=RUN_COLUMNS)
+    else:
+        runs = pd.DataFrame(columns=list(RUN_COLUMNS.values()))
+    if exp is not None:
+        settings = {k: v for k, v in exp.to_dict().items() if k != "extra"} | dict(exp.extra)
+        config = pd.DataFrame({"setting": list(settings), "value": [_value(v) for v in settings.values()]})
+        config_title = f"Experiment {exp.name!r} (experiments.toml)"
+    else:
+        exps, default = load_experiments(experiments_file)
+        config = pd.DataFrame([{"name": e.name + (" (default)" if e.name == default else ""), "env": e.env,
+                                "runs": e.runs, "N": _value(e.sizes or e.n_trajectories), "iterations": e.iterations,
+                                "algos": _value(e.algos), "description": e.description} for e in exps.values()])
+        config_title = "Experiments of experiments.toml"
+    text = ("Every run of the experiment's grid, whatever its status, with the code and package versions "
+            "that made it; the config hash identifies its settings.")
+    return Section(title="Runs and provenance", text=text, tables=(
+        Table(title="Runs", frame=runs, caption=caption, collapsed=len(runs) > FOLD_ROWS),
+        Table(title=config_title, frame=config, collapsed=len(config) > FOLD_ROWS)))
+
+
+def _versions(pkgs) -> str:
+    return ", ".join(f"{k} {v}" for k, v in (pkgs or {}).items())
+
+
+def _value(v) -> str:
+    if isinstance(v, (list, tuple)):
+        return ", ".join(map(str, v)) or "–"
+    return str(v) if v != "" else "–"
+
+
+def _when(col):
+    import pandas as pd
+
+    return pd.to_datetime(col).dt.strftime("%Y-%m-%d %H:%M:%S")
+
+
+# -- page header and footer ------------------------------------------------------------
+
+
+def _safe_url(url: str) -> str:
+    """The database URL without its password."""
+    import sqlalchemy as sa
+
+    try:
+        return sa.make_url(url).render_as_string(hide_password=True)
+    except sa.exc.ArgumentError:
+        return url
+
+
+def _generated_line(store, now, exp) -> str:
+    from gamps_cli.store import code_version
+
+    what = f"Experiment {exp.name}. " if exp else "Everything in the store. "
+    return f"{what}Generated {now:%Y-%m-%d %H:%M} UTC by gamps {code_version()} from {_safe_url(store.url)}."
+
+
+def _page_provenance(store, experiments_file, checks, now):
+    import pandas as pd
+
+    from gamps_cli.config import experiments_path
+    from gamps_cli.store import code_version, package_versions, sha256_of
+
+    rows = [("generated (UTC)", f"{now:%Y-%m-%d %H:%M:%S}"), ("gamps", code_version()),
+            ("packages", _versions(package_versions())), ("database", _safe_url(store.url)),
+            ("artifact directory", str(store.home.resolve())),
+            ("experiments file", str(experiments_path(experiments_file).resolve()))]
+    rows += [(f"check file {p}", f"sha256 {sha256_of(Path(p))}") for p in checks]
+    return pd.DataFrame(rows, columns=["what", "value"])
