@@ -508,12 +508,15 @@ def load_check_file(path: str | os.PathLike) -> CheckFile:
 # --- evaluation -----------------------------------------------------------------------
 
 
-def _g(v: float) -> str:
-    """A number for the table: 4 significant digits, ``inf``/``nan`` spelled out."""
+def _g(v: float, resolution: float | None = None) -> str:
+    """A number for the table: 4 significant digits, or enough decimals to show a
+    difference of ``resolution`` (a tight tolerance); ``inf``/``nan`` spelled out."""
     if isinstance(v, float) and math.isnan(v):
         return "nan"
     if isinstance(v, float) and math.isinf(v):
         return "inf" if v > 0 else "-inf"
+    if resolution is not None and 0 < resolution < 1e-3 * max(abs(v), 1e-300):
+        return f"{v:.{min(17, math.ceil(-math.log10(resolution)) + 1)}f}"
     return f"{v:.4g}"
 
 
@@ -603,8 +606,8 @@ def _eval_value(e: Expectation, df: "pd.DataFrame", check: CheckFile) -> list[Ve
 
     statistic = e.statistic or "mean"
     if e.tolerance is not None:
-        expected = f"{_g(e.expected)} ± {_g(e.tolerance)}"
-        rule = f"|{statistic} - {_g(e.expected)}| <= {_g(e.tolerance)}"
+        expected = f"{_g(e.expected, e.tolerance)} ± {_g(e.tolerance)}"
+        rule = f"|{statistic} - {_g(e.expected, e.tolerance)}| <= {_g(e.tolerance)}"
     else:
         expected = f"{_g(e.expected)} ± {_g(e.ci)} (paper)"
         rule = (f"the 95% Student-t CI of the mean overlaps {_g(e.expected)} ± {_g(e.ci)}; "
@@ -615,7 +618,7 @@ def _eval_value(e: Expectation, df: "pd.DataFrame", check: CheckFile) -> list[Ve
     if e.tolerance is not None:
         s = _stat(x, statistic)
         ok = abs(s - e.expected) <= e.tolerance + _rounding(s, e.expected)
-        return [_verdict(e, expected=expected, measured=f"{_g(s)} ({statistic} of {len(x)})",
+        return [_verdict(e, expected=expected, measured=f"{_g(s, e.tolerance)} ({statistic} of {len(x)})",
                          verdict="holds" if ok else "fails", rule=rule, n=len(x))]
     m, h, n = mean_ci(x)
     if n < 2:
