@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 GAMPS  := $(BIN)/gamps
 
-.PHONY: install test test-slow table1 figure2 figure1 figure3-minigolf bench bench-quick regression reproduce clean
+.PHONY: install browser test test-slow table1 figure2 figure1 figure3-minigolf bench bench-quick regression reproduce clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -14,7 +14,10 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)  ## create .venv and install gamps with its pinned dependencies
 
-test: $(STAMP)  ## the default test suite (what CI runs)
+browser:  ## Debian's chromium + chromium-driver for the HTML report test (needs root or sudo; required under CI=true)
+	bash scripts/install-browser.sh || [ "$${CI:-}" != "true" ]
+
+test: $(STAMP) browser  ## the default test suite (what CI runs)
 	$(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)  ## the tests marked slow
