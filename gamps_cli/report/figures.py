@@ -38,7 +38,7 @@ def curves(iterations: pd.DataFrame, by: list[str] | None = None, *, bands: str 
     from gamps_cli.errors import InvalidValueError
 
     if bands not in CURVE_BANDS:
-        raise InvalidValueError(f"unknown band {bands!r}: use one of {', '.join(CURVE_BANDS)}")
+        raise InvalidValueError(f"unknown bands {bands!r} (--bands): use one of {', '.join(CURVE_BANDS)}")
     by = list(by) if by else [c for c in ("env_id", "n_trajectories", "algo") if c in iterations.columns]
     cols = by + list(_STAT_COLUMNS)
     if iterations.empty:
@@ -149,7 +149,7 @@ def plot_curves(agg: pd.DataFrame, title: str = "", *, bands: str = "std", confi
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel(RETURN_LABEL)
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize="small")
+        ax.legend(loc="best", fontsize="small")
     for ax in axes[len(panels):]:
         ax.set_visible(False)
     band = "± 1 std over runs" if bands == "std" else f"{confidence:.0%} bootstrap CI of the mean"
