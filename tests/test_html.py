@@ -81,7 +81,7 @@ def test_values_are_escaped_and_verdicts_styled():
 
 
 def test_verdict_classes_and_numeric_alignment():
-    frame = pd.DataFrame({"n": [1, 2, 3, 4], "m": ["0.5 ± 0.1", "1e-3", "-", "2"],
+    frame = pd.DataFrame({"n": [1, 2, 3, 4], "m": ["0.5 ± 0.1", "1e-3", "-", "[-1.5, 2]"],
                           "verdict": ["holds", "fails", "inconclusive", "no data"], "name": ["a", "b", "c", "d"]})
     p = parse(render_page("t", [Section(title="s", tables=(Table(title="x", frame=frame),))], generated="g"))
     td = [a["class"].split() for t, a in p.tags if t == "td"]
@@ -291,10 +291,11 @@ def test_report_html_of_an_experiment(small_store, experiment_page):
     for algo in ("gamps", "reinforce"):
         vals = last.loc[last["algo"] == algo, "return"].to_numpy()
         lo, hi = stats.t.interval(0.95, len(vals) - 1, loc=vals.mean(), scale=stats.sem(vals))
-        row = summary[(summary["algo"] == algo) & (summary["metric"] == "final return")].iloc[0]
-        assert row["mean [95% t CI]"] == f"{vals.mean():.3f} [{lo:.3f}, {hi:.3f}]"
+        row = summary[(summary["algo"] == algo) & (summary["metric"] == "final_return")].iloc[0]
+        assert (row["mean"], row["t 95% CI"], row["runs"]) == (f"{vals.mean():.3f}", f"[{lo:.3f}, {hi:.3f}]", "2")
     poi = tables["learning-curves-table2-t"]
-    assert set(zip(poi["algorithm X"], poi["algorithm Y"])) == {("gamps", "reinforce"), ("reinforce", "gamps")}
+    assert set(zip(poi["metric"], poi["X"], poi["Y"])) == {(m, x, y) for m in ("final_return", "best_return")
+                                                           for x, y in (("gamps", "reinforce"), ("reinforce", "gamps"))}
 
     # Checks: one row per expectation, each verdict cell styled by its value.
     checks = tables["checks-table1-t"]

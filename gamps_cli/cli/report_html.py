@@ -16,9 +16,8 @@ RUN_COLUMNS = {"run_id": "id", "algo": "algo", "env_id": "env", "n_trajectories"
                "code_version": "code version", "package_versions": "package versions",
                "created_at": "created (UTC)", "finished_at": "finished (UTC)"}
 """runs_frame column -> heading of the runs table in "Runs and provenance"."""
-METRICS = {"final_return": "final return", "best_return": "best return"}
-"""Run-level returns of the summary table, and their headings."""
-HEADINGS = {"env_id": "env", "n_trajectories": "N"}
+METRICS = ("final_return", "best_return")
+"""Run-level returns of the summary tables."""
 FOLD_ROWS = 12
 """Tables longer than this are folded into a <details> element."""
 
@@ -38,7 +37,7 @@ def html(
     file and a rename; figures are embedded, nothing is loaded from elsewhere, no script
     runs, so it opens offline in any browser. Prints: the path of the page.
 
-    Example: gamps report html --experiment figure2 --checks checks/figure2.toml --out reports
+    Example: gamps report html --experiment figure2 --checks checks/paper-claims.toml --out reports
     """
     import datetime as dt
 
@@ -93,19 +92,20 @@ def _table1_section(store, exp):
 
 
 def _curves_section(store, exp):
-    """Learning curves: one figure per env (one panel per N), and the final/best return per group."""
+    """Learning curves (one panel per (env, N), as `gamps report curves`) and the final/best
+    return per group of runs."""
     from gamps_cli.report.figures import curves, plot_curves
-    from gamps_cli.report.html import Figure, Section, Table, figure_png
-    from gamps_cli.report.sources import grid_coverage, iterations_frame, runs_frame
+    from gamps_cli.report.html import Figure, Section, figure_png
+    from gamps_cli.report.sources import grid_coverage, iterations_of, runs_frame
+    from gamps_cli.report.summary import group_columns
 
-    its = iterations_frame(store, experiment=exp)
     runs = runs_frame(store, experiment=exp)
-    figures = []
-    for env_id, sub in its.groupby("env_id", sort=True) if not its.empty else ():
-        label = exp.name if exp else env_id
-        fig = plot_curves(curves(sub), title=label)
-        figures.append(Figure(title=f"Return per iteration — {label}", png=figure_png(fig),
-                              caption="Mean ± one standard deviation over runs, one panel per dataset size N."))
+    its = iterations_of(store, runs)
+    figures = ()
+    if not its.empty:
+        fig = plot_curves(curves(its, group_columns(runs)), title=f"experiment {exp.name}" if exp else "all stored runs")
+        figures = (Figure(title="Return per iteration", png=figure_png(fig),
+                          caption="Mean ± one standard deviation over runs, one panel per env and dataset size N."),)
     parts = []
     if exp is not None:
         parts.append(exp.description)
@@ -114,46 +114,30 @@ def _curves_section(store, exp):
                      f"(config, seed) grid are finished in the store.")
     if runs.empty:
         parts.append(f"Run `gamps train{f' --experiment {exp.name}' if exp else ''}` to fill this section.")
-    tables = () if runs.empty else _summary_tables(runs, several_envs=exp is None)
-    return Section(title="Learning curves", text="\n\n".join(p for p in parts if p), figures=tuple(figures), tables=tables)
+    tables = () if runs.empty else _summary_tables(runs)
+    return Section(title="Learning curves", text="\n\n".join(p for p in parts if p), figures=figures, tables=tables)
 
 
-def _summary_tables(runs, *, several_envs: bool):
-    """Per group of runs: final and best return (mean with its 95% t CI, IQM with its
-    bootstrap CI); per pair of algorithms: the probability that one's final return beats
-    the other's."""
+def _summary_tables(runs):
+    """The two tables of `gamps report summary`: per group of runs and metric, the mean with
+    its t and bootstrap CIs and the IQM with its bootstrap CI; per pair of algorithms, the
+    probability that one beats the other."""
     import pandas as pd
 
+    from gamps_cli.cli.report import _summary_views
     from gamps_cli.report.html import Table
     from gamps_cli.report.summary import group_columns, improvement_frame, summary_frame
 
     by = group_columns(runs)
-    summary = summary_frame(runs, by, metrics=tuple(METRICS))
-    keys = [c for c in by if several_envs or c != "env_id"]
-    rows = [{**{c: r[c] for c in keys}, "metric": METRICS[r["metric"]], "runs": r["n"],
-             "mean [95% t CI]": _interval(r["mean"], r["t_lo"], r["t_hi"]),
-             "IQM [95% bootstrap CI]": _interval(r["iqm"], r["boot_iqm_lo"], r["boot_iqm_hi"])}
-            for _, r in summary.iterrows()]
-    table = pd.DataFrame(rows).rename(columns=HEADINGS)
-    poi = improvement_frame(runs, by, "final_return")
-    poi = pd.DataFrame({**{HEADINGS.get(c, c): poi[c] for c in by if c != "algo" and (several_envs or c != "env_id")},
-                        "algorithm X": poi["x"], "algorithm Y": poi["y"],
-                        "P(X > Y) [95% bootstrap CI]": [_interval(p, lo, hi, 2) for p, lo, hi in zip(poi["poi"], poi["poi_lo"], poi["poi_hi"])],
-                        "runs X, Y": [f"{a}, {b}" for a, b in zip(poi["n_x"], poi["n_y"])]})
-    return (Table(title="Final and best return per group", frame=table,
-                  caption="Over the finished runs: final = return at the last iteration, best = highest return over the iterations."),
-            Table(title="Probability of improvement (final return)", frame=poi, collapsed=len(poi) > FOLD_ROWS,
-                  caption="P(X > Y) + ½ P(X = Y) over pairs of runs of the same group, with a stratified bootstrap CI."))
-
-
-def _interval(est: float, lo: float, hi: float, digits: int = 3) -> str:
-    import math
-
-    if math.isnan(est):
-        return "–"
-    if math.isnan(lo) or math.isnan(hi):
-        return f"{est:.{digits}f}"
-    return f"{est:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+    summary, poi = _summary_views(summary_frame(runs, by, METRICS),
+                                  pd.concat([improvement_frame(runs, by, m) for m in METRICS], ignore_index=True), by)
+    return (Table(title="Final and best return per group", frame=summary,
+                  caption="Over the finished runs: final_return = return at the last iteration, best_return = the "
+                          "highest over the iterations; 95% CIs (Student-t, and percentile bootstrap of the mean and "
+                          "of the interquartile mean)."),
+            Table(title="Probability of improvement", frame=poi, collapsed=len(poi) > FOLD_ROWS,
+                  caption="P(X > Y) + ½ P(X = Y) over pairs of runs of the same group, with its 95% stratified "
+                          "bootstrap CI."))
 
 
 def _checks_section(store, files, experiments_file):
@@ -172,8 +156,9 @@ def _checks_section(store, files, experiments_file):
     for path in files:
         check = load_check_file(path)
         verdicts = evaluate(check, load)
-        frame = pd.DataFrame([{c: getattr(v, c) if getattr(v, c) is not None else "" for c in CHECK_COLUMNS}
-                              for v in verdicts], columns=list(CHECK_COLUMNS))
+        cols = [c for c in CHECK_COLUMNS if c != "quote" or any(v.quote for v in verdicts)]  # no empty quote column
+        frame = pd.DataFrame([{c: getattr(v, c) if getattr(v, c) is not None else "" for c in cols} for v in verdicts],
+                             columns=cols)
         for v in verdicts:
             counts[v.verdict] = counts.get(v.verdict, 0) + 1
         tables.append(Table(title=check.title or Path(path).name, frame=frame, caption=str(path)))

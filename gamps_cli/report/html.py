@@ -174,12 +174,13 @@ def _table_html(frame: "pd.DataFrame", tid: str) -> str:
 
 
 _NUM = r"[-+−]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?%?|[-+]?inf|nan"
-_NUMBER = re.compile(rf"^\s*(?:{_NUM})(?:\s*±\s*(?:{_NUM}))?(?:\s*\[\s*(?:{_NUM})\s*,\s*(?:{_NUM})\s*\])?\s*$")
-"""A number, "mean ± half-width" or "estimate [lo, hi]"."""
+_INTERVAL = rf"\[\s*(?:{_NUM})\s*,\s*(?:{_NUM})\s*\]"
+_NUMBER = re.compile(rf"^\s*(?:(?:{_NUM})(?:\s*±\s*(?:{_NUM}))?(?:\s*{_INTERVAL})?|{_INTERVAL})\s*$")
+"""A number, "mean ± half-width", "estimate [lo, hi]" or "[lo, hi]"."""
 
 
 def _is_numeric(col: "pd.Series") -> bool:
-    """A column of numbers (or of "mean ± ci" / "x [lo, hi]" strings), booleans excepted."""
+    """A column of numbers (or of "mean ± ci" / "x [lo, hi]" / "[lo, hi]" strings), booleans excepted."""
     import pandas as pd
 
     if pd.api.types.is_bool_dtype(col):
@@ -261,8 +262,8 @@ a { color: var(--accent); }
 figure { margin: 1rem 0 1.5rem; }
 figure img { display: block; max-width: 100%; height: auto; border: 1px solid var(--line); border-radius: 4px; }
 .scroll { overflow-x: auto; margin: .3rem 0 1.2rem; }
-table { border-collapse: collapse; font-size: .88rem; font-variant-numeric: tabular-nums; }
-th, td { padding: .3rem .65rem; border-bottom: 1px solid var(--line); text-align: left; vertical-align: top; white-space: nowrap; }
+table { border-collapse: collapse; font-size: .85rem; font-variant-numeric: tabular-nums; }
+th, td { padding: .3rem .55rem; border-bottom: 1px solid var(--line); text-align: left; vertical-align: top; white-space: nowrap; }
 td.wrap { white-space: normal; min-width: 10ch; }
 thead th { background: #e8ecf0; border-bottom: 2px solid #b9c0c8; white-space: nowrap; }
 tbody tr:nth-child(even) { background: var(--zebra); }
