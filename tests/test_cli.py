@@ -505,7 +505,7 @@ def test_bad_db_url(tmp_path):
 
 def test_report_on_empty_store(tmp_path):
     r = invoke([*Loc(tmp_path).args(), "report", "table1"])
-    assert_clean_error(r, "no gridworld evaluations", "evaluate-gradient")
+    assert_clean_error(r, "no gamps/TwoAreasGridworld-v1 evaluations", "evaluate-gradient")
 
 
 def test_usage_errors_exit_non_zero(tmp_path):

@@ -135,3 +135,23 @@ def test_console_entry_point_gives_one_line_usage_errors(tmp_path, args, names):
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and names in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_table1_of_an_experiment_keeps_its_model_fit(tmp_path):
+    """table1 and table1-exact share their datasets; each report shows its own fit only."""
+    exp = tmp_path / "e.toml"
+    exp.write_text('[t]\nenv = "gridworld"\nruns = 2\nn_trajectories = 60\nn_validation = 60\nmodel_fit = "adam"\n'
+                   'model_steps = 50\n[tx]\nenv = "gridworld"\nruns = 2\nn_trajectories = 60\nn_validation = 60\n'
+                   'model_fit = "exact"\n')
+    base = ["--experiments", str(exp)]
+    for name in ("t", "tx"):
+        for stage in (["collect"], ["fit-model"], ["evaluate-gradient"]):
+            ok(invoke(tmp_path, *base, *stage, "--experiment", name))
+    rows = {}
+    for name in ("t", "tx"):
+        r = ok(invoke(tmp_path, *base, "report", "table1", "--experiment", name, "--format", "json"))
+        rows[name] = json.loads(r.stdout)
+    assert {r["model_fit"] for r in rows["t"]} == {"adam"} and {r["model_fit"] for r in rows["tx"]} == {"exact"}
+    assert all(r["runs"] == 2 for name in rows for r in rows[name])
+    q = {name: next(r["mean"] for r in rows[name] if r["method"] == "GAMPS" and r["metric"] == "q_mse") for name in rows}
+    assert q["t"] != q["tx"]

@@ -32,7 +32,8 @@ class TableFormat(str, Enum):
 def table1(
     ctx: typer.Context,
     n: Annotated[Optional[int], typer.Option("--n", help="Only datasets of this size.")] = None,
-    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Only the runs of this experiments.toml entry (its n, policy seed and seeds).")] = None,
+    experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Only the models of this experiments.toml entry (its env, n, policy seed, seeds, q and model fit).")] = None,
+    gridworld_env: Annotated[Optional[str], typer.Option("--env", help="Gridworld version without --experiment: gridworld (v1) or gridworld-v0.")] = None,
     fmt: Annotated[TableFormat, typer.Option("--format", help="text (rich table), csv, json or markdown.")] = TableFormat.text,
 ) -> None:
     """Table 1: accuracy, Q MSE and gradient cosine of ML vs GAMPS models (mean ± 95% CI).
@@ -43,20 +44,18 @@ def table1(
 
     Example: gamps report table1 --format markdown
     """
+    from gamps_cli.report.sources import evaluations_frame
+
     g = globals_of(ctx)
     exp = get_experiment(experiment, g.experiments) if experiment else None
     store = g.store()
-    evals = store.evaluations_frame()
-    env_id = get_domain("gridworld").env_id
-    if not evals.empty:
-        evals = evals[evals["env_id"] == env_id]
-        if n is not None:
-            evals = evals[evals["n_trajectories"] == n]
-        if exp is not None:
-            evals = evals[(evals["n_trajectories"] == exp.n_trajectories) & (evals["policy_seed"] == exp.policy_seed)
-                          & (evals["seed"] < exp.runs) & (evals["q"] == exp.q)]
+    env = exp.env if exp is not None else (gridworld_env or "gridworld")
+    evals = evaluations_frame(store, experiment=exp, env=env, n=n)  # an experiment: its datasets and its model fit
+    if exp is not None and not evals.empty:
+        evals = evals[evals["q"] == exp.q]
     if evals.empty:
-        raise NotFoundError("no gridworld evaluations in the store" + (f" with n = {n}" if n else "")
+        raise NotFoundError(f"no {get_domain(env).env_id} evaluations in the store" + (f" with n = {n}" if n else "")
+                            + (f" for experiment {exp.name!r}" if exp else "")
                             + ": run collect, fit-model and evaluate-gradient first")
     long = table1_frame(evals)
     if fmt is TableFormat.csv:
@@ -69,11 +68,11 @@ def table1(
             sys.stdout.write(wide.to_markdown(index=False) if _has_tabulate() else _markdown(wide))
             sys.stdout.write("\n")
         else:
-            t = Table(title="Table 1 — two-areas gridworld (mean ± 95% CI over runs)")
-            for c in ("method", "N", "q", "metric", "measured", "paper", "runs"):
+            t = Table(title=f"Table 1 — {get_domain(env).env_id} (mean ± 95% CI over runs)")
+            for c in ("method", "N", "q", "model fit", "metric", "measured", "paper", "runs"):
                 t.add_column(c, justify="right" if c in ("N", "q", "runs") else "left")
             for _, r in long.iterrows():
-                t.add_row(r["method"], str(r["n_trajectories"]), f"{r['q']:g}", METRIC_LABELS[r["metric"]],
+                t.add_row(r["method"], str(r["n_trajectories"]), f"{r['q']:g}", r["model_fit"], METRIC_LABELS[r["metric"]],
                           fmt_ci(r["mean"], r["ci95"]), fmt_ci(r["paper_mean"], r["paper_ci95"]), str(r["runs"]))
             out.print(t)
 

@@ -30,18 +30,20 @@ def table1_frame(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
     the paper's value. ``evals`` is :meth:`Store.evaluations_frame` (gridworld rows)."""
     rows = []
     if evals.empty:
-        return pd.DataFrame(columns=["method", "n_trajectories", "q", "metric", "mean", "ci95", "runs", "paper_mean", "paper_ci95"])
-    for (weighting, n, q), grp in evals.groupby(["weighting", "n_trajectories", "q"], sort=False):
+        return pd.DataFrame(columns=["method", "n_trajectories", "q", "model_fit", "metric", "mean", "ci95", "runs", "paper_mean", "paper_ci95"])
+    if "model_fit" not in evals:
+        evals = evals.assign(model_fit="exact")
+    for (weighting, n, q, fit), grp in evals.groupby(["weighting", "n_trajectories", "q", "model_fit"], sort=False):
         for metric in TABLE1_METRICS:
             if metric not in grp:
                 continue
             m, h, k = mean_ci(grp[metric].to_numpy(dtype=float), confidence)
             pm, ph = PAPER_TABLE1.get((weighting, metric), (float("nan"), float("nan")))
             rows.append({"method": METHOD_LABELS.get(weighting, weighting), "n_trajectories": int(n), "q": float(q),
-                         "metric": metric, "mean": m, "ci95": h, "runs": k, "paper_mean": pm, "paper_ci95": ph})
+                         "model_fit": fit, "metric": metric, "mean": m, "ci95": h, "runs": k, "paper_mean": pm, "paper_ci95": ph})
     order = {"ML": 0, "GAMPS": 1}
     df = pd.DataFrame(rows)
-    return df.sort_values(by=["n_trajectories", "q", "method"], key=lambda c: c.map(order) if c.name == "method" else c,
+    return df.sort_values(by=["n_trajectories", "q", "model_fit", "method"], key=lambda c: c.map(order) if c.name == "method" else c,
                           kind="stable").reset_index(drop=True)
 
 
@@ -57,8 +59,8 @@ def fmt_ci(mean: float, half: float) -> str:
 def table1_wide(df: pd.DataFrame) -> pd.DataFrame:
     """One row per (method, N, q), one column per metric (``mean ± ci``) and its paper value."""
     out = []
-    for (method, n, q), grp in df.groupby(["method", "n_trajectories", "q"], sort=False):
-        row = {"method": method, "N": n, "q": q, "runs": int(grp["runs"].max())}
+    for (method, n, q, fit), grp in df.groupby(["method", "n_trajectories", "q", "model_fit"], sort=False):
+        row = {"method": method, "N": n, "q": q, "model fit": fit, "runs": int(grp["runs"].max())}
         for _, r in grp.iterrows():
             label = METRIC_LABELS[r["metric"]]
             row[label] = fmt_ci(r["mean"], r["ci95"])
