@@ -276,7 +276,7 @@ def test_report_html_of_an_experiment(small_store, experiment_page):
     # Table 1 against the evaluations read straight from the store, with scipy's t interval.
     t1 = tables["table-1-table1-t"]
     evals = store.evaluations_frame()
-    assert len(t1) == 2 * 4
+    assert len(t1) == 2 * 4 and set(t1["model fit"]) == {m.config["model_fit"] for m in store.models()}
     for method, weighting in (("ML", "ml"), ("GAMPS", "gamps")):
         x = evals.loc[evals["weighting"] == weighting, "accuracy"].to_numpy()
         lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))

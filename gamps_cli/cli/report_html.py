@@ -66,7 +66,9 @@ def html(
 
 
 def _table1_section(store, exp):
-    """Table 1 (mean ± 95% CI per method) when the store holds matching gridworld evaluations."""
+    """Table 1 (mean ± 95% CI per method and model fit), one table per tabular gridworld
+    version with evaluations (an experiment: its env, datasets, q and model fit, as `gamps
+    report table1 --experiment`); None when there are none."""
     import pandas as pd
 
     from gamps_cli.domains import get_domain
@@ -74,21 +76,39 @@ def _table1_section(store, exp):
     from gamps_cli.report.sources import evaluations_frame
     from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame
 
-    if exp is not None and get_domain(exp.env).env_id != get_domain("gridworld").env_id:
+    if exp is not None and not get_domain(exp.env).discrete:
         return None
-    evals = evaluations_frame(store, experiment=exp, env="gridworld")
+    evals = evaluations_frame(store, experiment=exp, env=exp.env if exp is not None else None)
     if evals.empty:
         return None
-    long = table1_frame(evals)
-    frame = pd.DataFrame({"method": long["method"], "N": long["n_trajectories"], "q": long["q"],
-                          "metric": long["metric"].map(METRIC_LABELS),
-                          "measured (mean ± 95% CI)": [fmt_ci(m, h) for m, h in zip(long["mean"], long["ci95"])],
-                          "paper": [fmt_ci(m, h) for m, h in zip(long["paper_mean"], long["paper_ci95"])],
-                          "runs": long["runs"]})
+    if exp is not None:
+        evals = evals[evals["q"] == exp.q]
+    else:
+        evals = evals[[_is_tabular(e, get_domain) for e in evals["env_id"]]]
+    tables = []
+    for env_id, grp in evals.groupby("env_id", sort=True):
+        long = table1_frame(grp)
+        frame = pd.DataFrame({"method": long["method"], "N": long["n_trajectories"], "q": long["q"],
+                              "model fit": long["model_fit"], "metric": long["metric"].map(METRIC_LABELS),
+                              "measured (mean ± 95% CI)": [fmt_ci(m, h) for m, h in zip(long["mean"], long["ci95"])],
+                              "paper": [fmt_ci(m, h) for m, h in zip(long["paper_mean"], long["paper_ci95"])],
+                              "runs": long["runs"]})
+        tables.append(Table(title=f"{env_id}: ML vs GAMPS models", frame=frame))
+    if not tables:
+        return None
     text = ("Model accuracy on held-out transitions, Q mean squared error and cosine between the model-based "
             "gradient and the oracle (true-Q) / exact gradient, per method: mean ± 95% Student-t CI over runs, "
             "beside the paper's values.")
-    return Section(title="Table 1", text=text, tables=(Table(title="Two-areas gridworld: ML vs GAMPS models", frame=frame),))
+    return Section(title="Table 1", text=text, tables=tuple(tables))
+
+
+def _is_tabular(env_id: str, get_domain) -> bool:
+    from gamps_cli.errors import UnknownEnvError
+
+    try:
+        return get_domain(env_id).discrete
+    except UnknownEnvError:
+        return False
 
 
 def _curves_section(store, exp):
