@@ -423,8 +423,9 @@ def weights_cmd(
     domain = get_domain("gridworld")
     if dataset is not None:
         row = store.get_dataset(dataset)
-        if row.env_id != domain.env_id:
-            raise MismatchError(f"dataset {dataset} is of env {row.env_id}: the weight heatmaps are for {domain.env_id}")
+        if not get_domain(row.env_id).discrete:
+            raise MismatchError(f"dataset {dataset} is of env {row.env_id}: the weight heatmaps are for the gridworld")
+        domain = get_domain(row.env_id)
     else:
         rows = [r for r in store.datasets(env_id=domain.env_id) if r.n_trajectories == n]
         if not rows:
@@ -432,7 +433,9 @@ def weights_cmd(
         row = rows[0]
     batch = store.load_dataset(row)
     mass = weight_mass(domain.behaviour_policy(row.policy_seed), batch, domain.gamma, parse_q(q))
-    fig = plot_weights(mass, top_upper_actions(mass))
+    fig = plot_weights(mass, top_upper_actions(mass), openings=domain.layout.openings,
+                       title=f"Figure 1b/1c: {domain.env_id}\ndataset {row.id} (N = {row.n_trajectories}, seed {row.seed}), "
+                             f"weights at the behaviour policy\neach map normalised by its maximum; G = goal; white: wall")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     png, csv = out / "weights.png", out / "weights.csv"

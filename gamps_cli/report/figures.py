@@ -179,22 +179,29 @@ def top_upper_actions(mass: pd.DataFrame, k: int = 2) -> list[int]:
     return upper.groupby("action")["ml"].sum().sort_values(ascending=False).index[:k].tolist()
 
 
-def plot_weights(mass: pd.DataFrame, actions: list[int]) -> Figure:
+def plot_weights(mass: pd.DataFrame, actions: list[int], *, title: str = "", openings: tuple[int, ...] = ()) -> Figure:
     """Figure 1b/1c: 5x5 heatmaps, rows = (empirical, GAMPS), columns = actions; each
-    map normalised by its maximum."""
-    fig = Figure(figsize=(3.2 * len(actions), 6.0), layout="constrained")
+    map normalised by its maximum. The white line is the wall between the areas, broken
+    at the ``openings`` (columns where "up" from row 2 enters row 1)."""
+    fig = Figure(figsize=(4.3 * len(actions) + 1.0, 7.4), layout="constrained")
     axes = fig.subplots(2, len(actions), squeeze=False)
     for r, (name, label) in enumerate((("ml", "empirical δ (ML)"), ("gamps", "GAMPS weights η"))):
         for c, a in enumerate(actions):
+            ax = axes[r][c]
             sub = mass[mass["action"] == a].sort_values("state")
             grid = sub[name].to_numpy().reshape(gw.N_ROWS, gw.N_COLS)
             top = grid.max()
-            im = axes[r][c].imshow(grid / top if top > 0 else grid, cmap="viridis", vmin=0, vmax=1)
-            axes[r][c].set_title(f"{label}, action {a}", fontsize="small")
-            axes[r][c].set_xticks(range(gw.N_COLS))
-            axes[r][c].set_yticks(range(gw.N_ROWS))
-            axes[r][c].axhline(1.5, color="white", linewidth=1.5)  # the area boundary
-            for (y, x) in [(0, 0)]:
-                axes[r][c].text(x, y, "G", ha="center", va="center", color="white", fontweight="bold")
+            im = ax.imshow(grid / top if top > 0 else grid, cmap="viridis", vmin=0, vmax=1)
+            ax.set_title(f"{label}\naction {a} ({gw.EFFECT_NAMES[gw.UPPER_EFFECT[a]]} in the upper area)", fontsize="small")
+            ax.set_xticks(range(gw.N_COLS))
+            ax.set_yticks(range(gw.N_ROWS))
+            ax.set_xlabel("column")
+            ax.set_ylabel("row")
+            for col in range(gw.N_COLS):  # the wall between rows 1 and 2
+                if col not in openings:
+                    ax.plot([col - 0.5, col + 0.5], [1.5, 1.5], color="white", linewidth=2.5)
+            ax.text(0, 0, "G", ha="center", va="center", color="white", fontweight="bold")
+    if title:
+        fig.suptitle(title)
     fig.colorbar(im, ax=axes, shrink=0.6, label="normalised mass")
     return fig
