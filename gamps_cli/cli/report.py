@@ -424,7 +424,7 @@ def weights_cmd(
     if dataset is not None:
         row = store.get_dataset(dataset)
         if not get_domain(row.env_id).discrete:
-            raise MismatchError(f"dataset {dataset} is of env {row.env_id}: the weight heatmaps are for the gridworld")
+            raise MismatchError(f"dataset {dataset} is of env {row.env_id}: the weight heatmaps are for the gridworld ({domain.env_id} or {get_domain('gridworld-v0').env_id})")
         domain = get_domain(row.env_id)
     else:
         rows = [r for r in store.datasets(env_id=domain.env_id) if r.n_trajectories == n]
