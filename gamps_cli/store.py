@@ -39,7 +39,7 @@ import gamps_cli
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import CorruptArtifactError, NotFoundError, SchemaError
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Version of the tables; older stores are upgraded in place by :data:`MIGRATIONS`."""
 DEFAULT_HOME = "gamps-results"
 DB_FILENAME = "gamps.db"
@@ -87,6 +87,7 @@ class Provenance:
     seed: Mapped[int | None]
     code_version: Mapped[str] = mapped_column(String(80), default=code_version)
     package_versions: Mapped[dict[str, Any]] = mapped_column(default=package_versions)
+    host: Mapped[str | None] = mapped_column(String(255), default=platform.node)  # schema 3
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
@@ -167,7 +168,13 @@ def _migrate_1_to_2(conn) -> None:
     conn.execute(sa.text("ALTER TABLE iterations ADD COLUMN metrics JSON"))
 
 
-MIGRATIONS = {1: _migrate_1_to_2}
+def _migrate_2_to_3(conn) -> None:
+    """Schema 3 records the host that made every result row (``host``; NULL on older rows)."""
+    for table in ("datasets", "models", "evaluations", "runs"):
+        conn.execute(sa.text(f"ALTER TABLE {table} ADD COLUMN host VARCHAR(255)"))
+
+
+MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
 """``MIGRATIONS[v]`` upgrades a store of schema ``v`` to ``v + 1`` (named, versioned, each in one transaction)."""
 
 

@@ -6,6 +6,7 @@ evaluation. Every number printed is checked against the store's rows and numpy/s
 
 from __future__ import annotations
 
+import platform
 import json
 import math
 
@@ -276,7 +277,7 @@ def test_show_each_kind(loc):
     per_run = _final_and_best(stored_returns(loc)).set_index("run_id")
     assert run["status"] == "finished" and run["iterations_done"] == 3 and run["code_version"]
     assert run["final_return"] == per_run.loc[1, "final_return"] and run["best_return"] == per_run.loc[1, "best_return"]
-    assert run["host"] == "-" and run["package_versions"]["torch"]
+    assert run["host"] == platform.node() and run["package_versions"]["torch"]
     # one kind only; a corrupt and a missing file
     model_file = loc.root / store.get_model(1).path
     data = model_file.read_bytes()

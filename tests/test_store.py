@@ -494,6 +494,8 @@ def test_schema_1_store_is_migrated_in_place(tmp_path):
     store.record_iteration(run.id, k=0, ret=-1.0, grad_norm=1.0, ess=2.0, fit_loss=None, times={}, iterations_done=1, checkpoint=b"x")
     with store.engine.begin() as conn:  # make it a schema-1 store, as an older gamps wrote it
         conn.execute(sa.text("ALTER TABLE iterations DROP COLUMN metrics"))
+        for table in ("datasets", "models", "evaluations", "runs"):
+            conn.execute(sa.text(f"ALTER TABLE {table} DROP COLUMN host"))
         conn.execute(sa.text("UPDATE gamps_meta SET value = '1' WHERE key = 'schema_version'"))
     store.engine.dispose()
     cols = {r[1] for r in sqlite3.connect(tmp_path / "gamps.db").execute("PRAGMA table_info(iterations)")}
@@ -506,3 +508,8 @@ def test_schema_1_store_is_migrated_in_place(tmp_path):
     store.record_iteration(run.id, k=1, ret=-0.5, grad_norm=1.0, ess=2.0, fit_loss=None, times={}, iterations_done=2,
                            checkpoint=b"y", metrics={"bound_thm31": 3.5})
     assert store.iterations_frame([run.id]).set_index("k").loc[1, "bound_thm31"] == 3.5
+    assert store.get_run(run.id).host is None  # made before hosts were recorded
+    import platform
+
+    assert store.add_run(algo="ml", env_id=GRID.env_id, dataset_id=None, seed=1, config={}, config_hash="h",
+                         experiment=None).host == platform.node()
