@@ -193,6 +193,13 @@ def sha256_of(path: Path) -> str:
     return h.hexdigest()
 
 
+@functools.cache
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> str:
     """Write ``data`` to ``path`` through a temporary file and a rename; returns its sha256."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -202,6 +209,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> str:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would (mkstemp makes it 0600)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

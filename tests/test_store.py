@@ -309,6 +309,12 @@ def test_atomic_write_bytes(tmp_path):
     store_mod.atomic_write_bytes(p, b"bye")
     assert p.read_bytes() == b"bye"
     assert files_in(tmp_path) == [p]
+    import os
+    import stat
+
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~mask  # like open(), not mkstemp's 0600
 
 
 # =========================================================================== schema
