@@ -173,20 +173,15 @@ class GridworldEffectModel(TransitionModel):
             raise ValueError(f"model of gridworld {state['layout']} loaded into a {self.layout.version} model")
 
 
-def effect_nll_grad(W: np.ndarray, w: np.ndarray, a: np.ndarray, C: np.ndarray) -> np.ndarray:
+def effect_nll_grad(W: np.ndarray, w: np.ndarray, onehot_GA: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Gradient in ``W`` ``[A, M]`` of ``-sum_g w_g log(C_g . softmax(W[a_g]))``:
-    ``d/dW[a, m] = p_am (sum_{g: a_g = a} w_g) - p_am sum_{g: a_g = a} w_g C_gm / (C_g . p_a)``."""
-    z = W - W.max(-1, keepdims=True)
-    p = np.exp(z)
+    ``d/dW[a, m] = p_am (sum_{g: a_g = a} w_g) - p_am sum_{g: a_g = a} w_g C_gm / (C_g . p_a)``
+    (``onehot_GA[g, a] = 1[a_g = a]``: the per-group sums are small matrix products)."""
+    p = np.exp(W - W.max(-1, keepdims=True))
     p /= p.sum(-1, keepdims=True)
-    pg = p[a]  # [G, M]
-    lik = np.maximum((pg * C).sum(-1), 1e-300)
-    resp = (w / lik)[:, None] * C  # [G, M]
-    tot = np.zeros(W.shape[0])
-    np.add.at(tot, a, w)
-    acc = np.zeros_like(W)
-    np.add.at(acc, a, resp)
-    return p * tot[:, None] - p * acc
+    lik = np.maximum(((onehot_GA @ p) * C).sum(-1), 1e-300)  # [G]
+    acc = onehot_GA.T @ ((w / lik)[:, None] * C)  # [A, M]
+    return p * ((onehot_GA.T @ w)[:, None] - acc)
 
 
 def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, lr: float,
@@ -194,16 +189,16 @@ def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, 
     """``steps`` Adam steps (torch.optim.Adam's update, step for step) from ``W = 0`` on the
     pooled weighted NLL; returns ``(W, max |gradient| at the end)``."""
     b1, b2 = betas
+    onehot = np.eye(gw.N_ACTIONS)[a]
     W = np.zeros((gw.N_ACTIONS, gw.N_EFFECTS))
     m = np.zeros_like(W)
     v = np.zeros_like(W)
     for t in range(1, steps + 1):
-        g = effect_nll_grad(W, w, a, C)
+        g = effect_nll_grad(W, w, onehot, C)
         m = b1 * m + (1 - b1) * g
         v = b2 * v + (1 - b2) * g * g
-        denom = np.sqrt(v) / math.sqrt(1 - b2**t) + eps
-        W = W - (lr / (1 - b1**t)) * m / denom
-    return W, float(np.abs(effect_nll_grad(W, w, a, C)).max())
+        W = W - (lr / (1 - b1**t)) * m / (np.sqrt(v) / math.sqrt(1 - b2**t) + eps)
+    return W, float(np.abs(effect_nll_grad(W, w, onehot, C)).max())
 
 
 def _solve_simplex_row(w: np.ndarray, C: np.ndarray, p0: np.ndarray, tol: float):
