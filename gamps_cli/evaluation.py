@@ -16,7 +16,7 @@ import torch
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import GridworldDomain
 from gamps_cli.gradients import cosine_similarity, mvg_coefficients
-from gamps_cli.models import GridworldEffectModel
+from gamps_cli.domains.gridworld import GridworldEffectModel
 from gamps_cli.policies import Policy, TabularSoftmaxPolicy
 from gamps_cli.value import evaluate_policy, softmax_policy_gradient
 from gamps_cli.weighting import importance_weights
@@ -99,7 +99,7 @@ def continuous_metrics(domain, policy: Policy, model, train: TrajectoryBatch, va
     """What applies on a continuous env: the model's mean NLL on training and held-out
     transitions, and the cosine between the MVG with the model's Monte Carlo Q and the
     MVG with Monte Carlo Q from the true dynamics (same rollout settings)."""
-    from gamps_cli.models import MinigolfTrueDynamics
+    from gamps_cli.domains.minigolf import MinigolfTrueDynamics
 
     def mean_nll(b: TrajectoryBatch) -> float:
         return float(-model.log_prob(b.obs_NT, b.act_NT, b.next_obs_NT)[b.mask_NT].mean())

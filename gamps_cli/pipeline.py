@@ -11,7 +11,7 @@ from gamps_cli.domains import Domain, GridworldDomain, check_positive, data_rng,
 from gamps_cli.errors import InvalidValueError, MismatchError
 from gamps_cli.evaluation import NOT_APPLICABLE_MC, continuous_metrics, gridworld_metrics
 from gamps_cli.train import iteration_generator
-from gamps_cli.models import GridworldEffectModel
+from gamps_cli.domains.gridworld import GridworldEffectModel
 from gamps_cli.store import DatasetRow, EvaluationRow, ModelRow, Store
 from gamps_cli.weighting import check_weighting, transition_weights
 

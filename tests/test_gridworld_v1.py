@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import envs
 from envs import gridworld as gw
 from gamps_cli.domains import data_rng, get_domain
-from gamps_cli.models import GridworldEffectModel, adam_effect_fit
+from gamps_cli.domains.gridworld import GridworldEffectModel, adam_effect_fit
 from gamps_cli.weighting import transition_weights
 
 V1 = get_domain("gridworld")

@@ -7,7 +7,7 @@ import torch
 from envs import gridworld as gw
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import data_rng, get_domain
-from gamps_cli.models import GridworldEffectModel
+from gamps_cli.domains.gridworld import GridworldEffectModel
 from gamps_cli.weighting import transition_weights
 
 D = get_domain("gridworld-v0")

@@ -1,0 +1,77 @@
+"""The contract every domain fulfils, and helpers shared by the stages."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+import torch
+
+from gamps_cli.data import TrajectoryBatch
+from gamps_cli.errors import InvalidValueError
+from gamps_cli.models import TransitionModel
+from gamps_cli.policies import Policy
+
+
+class Domain(ABC):
+    """One environment of the paper, with everything the stages need from it."""
+
+    name: str
+    env_id: str
+    gamma: float
+    horizon: int
+    discrete: bool
+    default_n: int
+    """Dataset size of the paper's experiment on this env."""
+
+    @abstractmethod
+    def behaviour_policy(self, policy_seed: int) -> Policy:
+        """pi_b (= theta_0) of an experiment with this ``policy_seed``."""
+
+    @abstractmethod
+    def collect(self, policy: Policy, n: int, rng: np.random.Generator) -> TrajectoryBatch:
+        """``n`` trajectories of ``policy``, all simulated at once (a loop over time only)."""
+
+    @abstractmethod
+    def make_model(self) -> TransitionModel:
+        """A fresh transition model of the domain's model class."""
+
+    @abstractmethod
+    def q_values(self, policy: Policy, model: TransitionModel, batch: TrajectoryBatch,
+                 generator: torch.Generator) -> torch.Tensor:
+        """``Q^{pi, p_hat}(s[i,t], a[i,t])`` for every transition of ``batch``, ``[N, T]``."""
+
+    @abstractmethod
+    def v_values(self, policy: Policy, model: TransitionModel, batch: TrajectoryBatch,
+                 generator: torch.Generator) -> torch.Tensor:
+        """``V^{pi, p_hat}(s[i,t])`` for every transition of ``batch``, ``[N, T]`` (the MVG's
+        state-value baseline, SPEC §1)."""
+
+    @abstractmethod
+    def evaluate_return(self, policy: Policy, generator: torch.Generator) -> float:
+        """Discounted return of ``policy`` on the real env (exact where possible)."""
+
+    def model_settings(self, settings: dict | None = None) -> dict:
+        """The model-fit settings a fitted model records (and is found by)."""
+        return {}
+
+    # Optimiser settings of SPEC (Adam): policy learning rate and betas.
+    policy_lr: float
+    policy_betas: tuple[float, float] = (0.9, 0.999)
+
+    def train_defaults(self) -> dict:
+        """Domain settings of a training run (SPEC), recorded in its config."""
+        return {}
+
+
+def check_positive(name: str, value: int) -> int:
+    if value is None or value <= 0:
+        raise InvalidValueError(f"{name} must be a positive integer, got {value}")
+    return value
+
+
+def data_rng(seed: int, role: str) -> np.random.Generator:
+    """The generator of a dataset: training and validation sets of one seed use
+    independent streams."""
+    stream = {"train": 0, "validation": 1}[role]
+    return np.random.default_rng([seed, stream])

@@ -1,0 +1,304 @@
+"""The two-areas gridworld (SPEC §2) as a domain: behaviour policy, batched collection,
+exact DP, and its model class (the effect model with its Adam and exact fits)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from envs import gridworld as gw
+from gamps_cli.data import TrajectoryBatch
+from gamps_cli.domains.base import Domain
+from gamps_cli.models import DTYPE, FitResult, TransitionModel
+from gamps_cli.policies import Policy, TabularSoftmaxPolicy
+from gamps_cli.value import evaluate_policy, expected_return
+
+BEHAVIOUR_LOGIT = 20.0
+UPPER_INIT_STD = 0.1
+
+
+class GridworldDomain(Domain):
+    """The two-areas gridworld, in one of its layouts (SPEC §2): ``gridworld`` is v1 (the
+    paper's experiments), ``gridworld-v0`` the first reconstruction."""
+
+    default_n = 1000
+    gamma = gw.GAMMA
+    discrete = True
+    policy_lr = 0.2
+    policy_betas = (0.9, 0.999)
+
+    def __init__(self, layout: gw.Layout, name: str) -> None:
+        self.layout, self.name = layout, name
+        self.env_id = layout.env_id
+        self.horizon = layout.horizon
+
+    def train_defaults(self) -> dict:
+        """v1 fits its model as the paper did (Adam, lr 0.01, 500 steps from W = 0); v0
+        keeps the exact argmax it was first reproduced with."""
+        if self.layout is gw.V1:
+            return {"model_fit": "adam", "model_steps": 500, "model_lr": 0.01}
+        return {}  # v0 (exact fit): as first recorded, so its earlier runs keep their config hashes
+
+    def behaviour_policy(self, policy_seed: int) -> TabularSoftmaxPolicy:
+        """Upper area: logits i.i.d. N(0, 0.1^2) from ``policy_seed``. Lower area, v0: logit
+        20 on "up" (3), or "left" (2) on row 2, columns 1-4. v1: deterministic and exactly
+        fixed (zero score): action 0 (lower-area effect right) while it moves the agent,
+        i.e. left of column 4, else action 3 (effect up)."""
+        logits = np.zeros((gw.N_STATES, gw.N_ACTIONS))
+        rng = np.random.default_rng(policy_seed)
+        upper = [s for s in range(gw.N_STATES) if gw.is_upper(s)]
+        logits[upper] = rng.normal(0.0, UPPER_INIT_STD, size=(len(upper), gw.N_ACTIONS))
+        lower = [s for s in range(gw.N_STATES) if not gw.is_upper(s)]
+        if self.layout is gw.V0:
+            for s in lower:
+                row, col = divmod(s, gw.N_COLS)
+                logits[s, 2 if (row == 2 and col > 0) else 3] = BEHAVIOUR_LOGIT
+            return TabularSoftmaxPolicy(torch.tensor(logits))
+        fixed = np.full(gw.N_STATES, -1, dtype=np.int64)
+        for s in lower:
+            fixed[s] = 0 if s % gw.N_COLS < gw.N_COLS - 1 else 3
+        return TabularSoftmaxPolicy(torch.tensor(logits), torch.as_tensor(fixed))
+
+    def collect(self, policy: Policy, n: int, rng: np.random.Generator) -> TrajectoryBatch:
+        assert isinstance(policy, TabularSoftmaxPolicy)
+        H = self.horizon
+        obs = np.zeros((n, H), dtype=np.int64)
+        act = np.zeros((n, H), dtype=np.int64)
+        nxt = np.zeros((n, H), dtype=np.int64)
+        rew = np.zeros((n, H))
+        term = np.zeros((n, H), dtype=bool)
+        mask = np.zeros((n, H), dtype=bool)
+        s = self.layout.sample_initial(rng, n)
+        alive = np.ones(n, dtype=bool)
+        for t in range(H):
+            a = policy.sample_np(s, rng)
+            s2, r, done = self.layout.step_batch(s, a, rng)
+            mask[:, t] = alive
+            obs[:, t], act[:, t], nxt[:, t], rew[:, t], term[:, t] = s, a, s2, r, done
+            alive = alive & ~done
+            s = s2
+        trunc = np.zeros_like(term)
+        trunc[:, H - 1] = alive  # still running at the time limit
+        for x in (obs, act, nxt, rew, term):
+            x[~mask] = 0
+        obs_t, act_t = torch.as_tensor(obs), torch.as_tensor(act)
+        logp = policy.log_prob(obs_t, act_t)
+        return TrajectoryBatch(
+            obs_NT=obs_t,
+            act_NT=act_t,
+            rew_NT=torch.as_tensor(rew),
+            next_obs_NT=torch.as_tensor(nxt),
+            terminated_NT=torch.as_tensor(term),
+            truncated_NT=torch.as_tensor(trunc),
+            logp_b_NT=torch.where(torch.as_tensor(mask), logp, torch.zeros_like(logp)),
+            mask_NT=torch.as_tensor(mask),
+        )
+
+    def make_model(self, settings: dict | None = None) -> GridworldEffectModel:
+        st = {**self.train_defaults(), **(settings or {})}
+        return GridworldEffectModel(layout=self.layout, fit=st.get("model_fit", "exact"),
+                                    steps=int(st.get("model_steps", 500)), lr=float(st.get("model_lr", 0.01)))
+
+    def model_settings(self, settings: dict | None = None) -> dict:
+        """The model-fit settings a model row records (and is found by)."""
+        st = {**self.train_defaults(), **(settings or {})}
+        if st.get("model_fit", "exact") == "exact":
+            return {"model_fit": "exact"}
+        return {"model_fit": "adam", "model_steps": int(st.get("model_steps", 500)), "model_lr": float(st.get("model_lr", 0.01))}
+
+    def q_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
+        """Exact DP under the model's transition tensor, read at the data's (s, a)."""
+        q_SA, _ = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
+        return q_SA[batch.obs_NT, batch.act_NT]
+
+    def v_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
+        """``V_hat(s) = sum_a pi(a|s) Q_hat(s, a)`` under the model (exact), at the data's states."""
+        _, v_S = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
+        return v_S[batch.obs_NT]
+
+    def evaluate_return(self, policy, generator=None, settings: dict | None = None) -> float:
+        """Exact J from the initial distribution (DP on the true dynamics)."""
+        return float(expected_return(self.true_transitions(), self.rewards(), policy.probs(),
+                                     self.initial_distribution(), self.gamma))
+
+    # Exact quantities (tabular only).
+    def true_transitions(self) -> torch.Tensor:
+        return self.layout.transition_tensor()
+
+    def rewards(self) -> torch.Tensor:
+        return torch.as_tensor(gw.REWARD)
+
+    def initial_distribution(self) -> torch.Tensor:
+        return torch.as_tensor(gw.INITIAL_DIST)
+
+
+class GridworldEffectModel(TransitionModel):
+    """``p_hat(m | s, a) = softmax(W[a])`` over the 5 movement effects (SPEC §2).
+
+    The next state is ``MOVE[s, m]`` with the layout's known geometry, so
+    ``p_hat(s' | s, a) = sum_m p_hat(m | a) 1[s' = MOVE[s, m]]``; one effect table for all
+    states means the class can represent only one of the two areas.
+
+    Two fits of the weighted log-likelihood (weights normalised to sum to one), both on
+    transitions first pooled into (action, set of consistent effects) groups, so each step
+    costs O(#groups) whatever the dataset size:
+
+    - ``fit="exact"``: the argmax. The objective is concave in the effect probabilities and
+      separates over actions, so per action a concave programme on the 5-simplex: a few
+      expectation-maximisation steps from the uniform table, then SLSQP (scipy) to the
+      optimum (EM's multiplicative updates cannot revive an effect a previous fit drove to
+      zero, so every fit starts from the uniform table; the optimum does not depend on it).
+    - ``fit="adam"``: the paper's protocol (App. B.1, SPEC §2 v1): ``steps`` full-batch Adam
+      steps (lr ``lr``, betas (0.9, 0.999), eps 1e-8) on ``-sum w log p_hat`` from ``W = 0``,
+      every fit. It stops short of the argmax where the weights are spread thin -- which
+      is what the paper's Table 1 reflects.
+    """
+
+    kind = "gridworld-effects"
+    FITS = ("exact", "adam")
+
+    def __init__(self, W: torch.Tensor | None = None, *, layout: gw.Layout = gw.V0, fit: str = "exact",
+                 steps: int = 500, lr: float = 0.01, em_steps: int = 50, tol: float = 1e-13) -> None:
+        if fit not in self.FITS:
+            raise ValueError(f"unknown model fit {fit!r}: use one of {', '.join(self.FITS)}")
+        self.W = torch.zeros(gw.N_ACTIONS, gw.N_EFFECTS, dtype=DTYPE) if W is None else torch.as_tensor(W, dtype=DTYPE)
+        self.layout, self.fit_method, self.steps, self.lr = layout, fit, int(steps), float(lr)
+        self.em_steps = em_steps
+        self.tol = tol
+
+    def effect_probs(self) -> torch.Tensor:
+        """``p_hat(m | a)``, ``[A, M]``."""
+        return torch.softmax(self.W, dim=-1)
+
+    def transition_tensor(self) -> torch.Tensor:
+        """``P_hat[s, a, s']`` for DP (goal absorbing, as in the geometry)."""
+        return self.layout.effects_to_transitions(self.effect_probs())
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        return torch.log(self.transition_tensor()[obs.long(), act.long(), next_obs.long()])
+
+    def most_likely_next(self) -> torch.Tensor:
+        """``argmax_{s'} p_hat(s' | s, a)``, ``[S, A]`` (ties: the lowest state index)."""
+        return self.transition_tensor().argmax(-1)
+
+    def consistent_effects(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """``C[..., m] = 1[MOVE[s, m] == s']``: the effects that explain each transition."""
+        move = torch.as_tensor(self.layout.MOVE)
+        return move[obs.long()] == next_obs.long()[..., None]
+
+    def pooled(self, batch: TrajectoryBatch, weights_NT: torch.Tensor):
+        """``(w_G, a_G, C_GM)``: the transitions' weights summed per (action, consistent-effect
+        pattern) group (4 x 2^5 groups at most), each group's action and pattern."""
+        m = batch.mask_NT
+        act = batch.act_NT[m].long()
+        cons = self.consistent_effects(batch.obs_NT[m], batch.next_obs_NT[m])
+        if not bool(cons.any(-1).all()):
+            raise ValueError(f"a transition is not explained by any movement effect: not {self.layout.env_id} data")
+        w = weights_NT[m].to(DTYPE)
+        code = (cons.long() * (2 ** torch.arange(gw.N_EFFECTS))).sum(-1)
+        key = act * 32 + code
+        pooled = torch.zeros(gw.N_ACTIONS * 32, dtype=DTYPE).index_add_(0, key, w)
+        keys = torch.nonzero(pooled > 0).squeeze(1)
+        gc = ((keys % 32)[:, None] // (2 ** torch.arange(gw.N_EFFECTS))) % 2 == 1  # [G, M]
+        return pooled[keys], keys // 32, gc
+
+    def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
+        gw_, ga, gc = self.pooled(batch, weights_NT)
+
+        def nll(p: torch.Tensor) -> float:
+            return -float((gw_ * torch.log((p[ga] * gc).sum(-1))).sum())
+
+        if self.fit_method == "adam":
+            W, grad_max = adam_effect_fit(gw_.numpy(), ga.numpy(), gc.numpy().astype(float), steps=self.steps, lr=self.lr)
+            self.W = torch.from_numpy(W)
+            return FitResult(loss=nll(self.effect_probs()), iterations=self.steps, converged=grad_max < 1e-6)
+        p = torch.full((gw.N_ACTIONS, gw.N_EFFECTS), 1.0 / gw.N_EFFECTS, dtype=DTYPE)
+        # A few EM steps from the uniform table bring p near the optimum ...
+        for _ in range(self.em_steps):
+            resp = p[ga] * gc
+            resp = resp / resp.sum(-1, keepdim=True)
+            counts = torch.zeros_like(p).index_add_(0, ga, resp * gw_[:, None])
+            tot = counts.sum(-1, keepdim=True)
+            p = torch.where(tot > 0, counts / tot.clamp_min(1e-300), p)
+        # ... and a sequential quadratic programme per action finishes the job: EM alone
+        # can take 1e5+ steps where effects share ambiguous transitions.
+        converged, iters = True, self.em_steps
+        for a in range(gw.N_ACTIONS):
+            sel = ga == a
+            if not bool(sel.any()):
+                continue
+            if _stationarity(gw_[sel].numpy(), gc[sel].numpy().astype(float), p[a].numpy()) < 1e-12:
+                continue  # EM already reached the optimum of this action
+            row, stat, nit = _solve_simplex_row(gw_[sel].numpy(), gc[sel].numpy().astype(float), p[a].numpy(), self.tol)
+            p[a] = torch.from_numpy(row)
+            converged &= stat < 1e-8
+            iters += nit
+        self.W = torch.log(p.clamp_min(1e-300))
+        return FitResult(loss=nll(self.effect_probs()), iterations=iters, converged=bool(converged))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "W": self.W.tolist(), "layout": self.layout.version}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.W = torch.tensor(np.asarray(state["W"], dtype=np.float64))
+        if "layout" in state and state["layout"] != self.layout.version:
+            raise ValueError(f"model of gridworld {state['layout']} loaded into a {self.layout.version} model")
+
+
+def effect_nll_grad(W: np.ndarray, w: np.ndarray, onehot_GA: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Gradient in ``W`` ``[A, M]`` of ``-sum_g w_g log(C_g . softmax(W[a_g]))``:
+    ``d/dW[a, m] = p_am (sum_{g: a_g = a} w_g) - p_am sum_{g: a_g = a} w_g C_gm / (C_g . p_a)``
+    (``onehot_GA[g, a] = 1[a_g = a]``: the per-group sums are small matrix products)."""
+    p = np.exp(W - W.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    lik = np.maximum(((onehot_GA @ p) * C).sum(-1), 1e-300)  # [G]
+    acc = onehot_GA.T @ ((w / lik)[:, None] * C)  # [A, M]
+    return p * ((onehot_GA.T @ w)[:, None] - acc)
+
+
+def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, lr: float,
+                    betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> tuple[np.ndarray, float]:
+    """``steps`` Adam steps (torch.optim.Adam's update, step for step) from ``W = 0`` on the
+    pooled weighted NLL; returns ``(W, max |gradient| at the end)``."""
+    b1, b2 = betas
+    onehot = np.eye(gw.N_ACTIONS)[a]
+    W = np.zeros((gw.N_ACTIONS, gw.N_EFFECTS))
+    m = np.zeros_like(W)
+    v = np.zeros_like(W)
+    for t in range(1, steps + 1):
+        g = effect_nll_grad(W, w, onehot, C)
+        m = b1 * m + (1 - b1) * g
+        v = b2 * v + (1 - b2) * g * g
+        W = W - (lr / (1 - b1**t)) * m / (np.sqrt(v) / math.sqrt(1 - b2**t) + eps)
+    return W, float(np.abs(effect_nll_grad(W, w, onehot, C)).max())
+
+
+def _solve_simplex_row(w: np.ndarray, C: np.ndarray, p0: np.ndarray, tol: float):
+    """``max_p sum_g w_g log(C_g . p)`` over the simplex (weights rescaled to sum to one)."""
+    from scipy.optimize import minimize
+
+    w = w / w.sum()
+
+    def f(p):
+        z = np.maximum(C @ p, 1e-300)
+        return -float(w @ np.log(z)), -(C.T @ (w / z))
+
+    res = minimize(f, np.clip(p0, 1e-12, 1.0), jac=True, method="SLSQP", bounds=[(0.0, 1.0)] * C.shape[1],
+                   constraints=[{"type": "eq", "fun": lambda p: p.sum() - 1.0, "jac": lambda p: np.ones_like(p)}],
+                   options={"ftol": tol, "maxiter": 500})
+    p = np.clip(res.x, 0.0, None)
+    p = p / p.sum()
+    return p, _stationarity(w, C, p), int(res.nit)
+
+
+def _stationarity(w: np.ndarray, C: np.ndarray, p: np.ndarray) -> float:
+    """Largest gradient of the weight-normalised objective in the softmax logits:
+    ``d f / d W_m = p_m (grad_m - 1)`` (``grad . p = 1``); 0 at the optimum."""
+    w = w / w.sum()
+    grad = C.T @ (w / np.maximum(C @ p, 1e-300))
+    return float(np.abs(p * (grad - 1.0)).max())
+
+
