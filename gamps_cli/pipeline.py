@@ -7,9 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
-from gamps_cli.domains import Domain, GridworldDomain, check_positive, data_rng, get_domain
+from gamps_cli.domains import Domain, check_positive, data_rng, get_domain
 from gamps_cli.errors import InvalidValueError, MismatchError
-from gamps_cli.evaluation import NOT_APPLICABLE_MC, continuous_metrics, gridworld_metrics
 from gamps_cli.train import iteration_generator
 from gamps_cli.domains.gridworld import GridworldEffectModel
 from gamps_cli.store import DatasetRow, EvaluationRow, ModelRow, Store
@@ -126,20 +125,22 @@ def select_models(store: Store, ids: list[int] | None) -> list[ModelRow]:
     return store.models()
 
 
-def evaluate_models(store: Store, models: list[ModelRow], *, force: bool = False, advance: Progress = _noop) -> list[Made]:
-    """Table 1 metrics for each model (reused when already evaluated, unless ``force``)."""
+def evaluate_models(store: Store, models: list[ModelRow], *, force: bool = False, settings: dict | None = None,
+                    advance: Progress = _noop) -> list[Made]:
+    """Table 1 metrics for each model (reused when already evaluated, unless ``force``);
+    ``settings`` override the domain's evaluation settings (e.g. ``oracle_transitions``)."""
     out: list[Made] = []
     for mo in models:
         ev = None if force else store.evaluation_for(mo.id)
         created = ev is None
         if created:
-            ev = _evaluate_one(store, mo)
+            ev = _evaluate_one(store, mo, settings or {})
         out.append(Made("evaluation", ev.id, created, {"model_id": mo.id, "weighting": mo.weighting, **ev.metrics}))
         advance(f"model {mo.id}")
     return out
 
 
-def _evaluate_one(store: Store, mo: ModelRow) -> EvaluationRow:
+def _evaluate_one(store: Store, mo: ModelRow, settings: dict) -> EvaluationRow:
     domain = get_domain(mo.env_id)
     ds = store.get_dataset(mo.dataset_id)
     model = domain.make_model(mo.config)
@@ -148,14 +149,8 @@ def _evaluate_one(store: Store, mo: ModelRow) -> EvaluationRow:
     val_row = store.validation_for(ds.id)
     validation = store.load_dataset(val_row) if val_row else None
     policy = domain.behaviour_policy(ds.policy_seed)
-    if isinstance(domain, GridworldDomain):
-        metrics = gridworld_metrics(domain, policy, model, train, validation, mo.q)
-        config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "references": ["oracle", "exact"],
-                  "validation": val_row.id if val_row else None}
-    else:
-        gen = iteration_generator(ds.seed, 0, 2)
-        metrics = continuous_metrics(domain, policy, model, train, validation, gen)
-        config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "references": ["oracle_mc"],
-                  "validation": val_row.id if val_row else None, "not_applicable": list(NOT_APPLICABLE_MC),
-                  "why": "accuracy, Q MSE and the exact gradient need exact DP (tabular dynamics)"}
+    metrics, about = domain.evaluation_metrics(policy, model, train, validation, q=mo.q,
+                                               generator=iteration_generator(ds.seed, 0, 2), settings=settings)
+    config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "validation": val_row.id if val_row else None,
+              **about}
     return store.add_evaluation(model=mo, validation_id=val_row.id if val_row else None, metrics=metrics, config=config)

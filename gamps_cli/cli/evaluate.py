@@ -19,6 +19,7 @@ def evaluate_gradient(
     model_ids: Annotated[Optional[list[int]], typer.Argument(help="Model ids (default: every model not yet evaluated).")] = None,
     experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Every model fitted on this experiment's datasets.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Recompute evaluations that exist.")] = False,
+    oracle_transitions: Annotated[Optional[int], typer.Option("--oracle-transitions", help="Swimmer: training transitions (a random subsample) on which the MVG with the model's Q is compared with the MVG with Q from real MuJoCo rollouts (default 200; the expensive part).")] = None,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
 ) -> None:
     """Evaluate fitted models at the behaviour policy (gridworld: exact DP).
@@ -29,13 +30,19 @@ def evaluate_gradient(
     Reads: models and datasets from the store. Writes: rows in the `evaluations` table.
     Prints: the evaluation ids and metrics.
 
-    On continuous envs (minigolf), without exact DP: training and held-out NLL, and the
-    cosine of the MVG with the model's Monte Carlo Q against the MVG with Monte Carlo Q
-    from the true dynamics (cosine_oracle_mc).
+    On continuous envs (minigolf, swimmer), without exact DP: training and held-out NLL,
+    and the cosine of the MVG with the model's Monte Carlo Q against the MVG with Monte
+    Carlo Q from the true dynamics (cosine_oracle_mc; on swimmer real MuJoCo rollouts
+    restarted from the data's states, on a subsample of --oracle-transitions transitions).
 
     Example: gamps evaluate-gradient
     """
     g = globals_of(ctx)
+    settings = {}
+    if oracle_transitions is not None:
+        from gamps_cli.domains import check_positive
+
+        settings["oracle_transitions"] = check_positive("--oracle-transitions", oracle_transitions)
     store = g.store()
     if experiment:
         exp = get_experiment(experiment, g.experiments)
@@ -47,7 +54,8 @@ def evaluate_gradient(
     else:
         models = pipeline.select_models(store, model_ids)
     with progress("evaluate", len(models)) as bar:
-        made = pipeline.evaluate_models(store, models, force=force, advance=lambda _: bar.advance(bar.task_ids[0]))
+        made = pipeline.evaluate_models(store, models, force=force, settings=settings,
+                                        advance=lambda _: bar.advance(bar.task_ids[0]))
     emit_rows([m.as_dict() for m in made], fmt, title="evaluations")
     if any(not get_domain_of(m.env_id).discrete for m in models):
         from gamps_cli.cli.common import err

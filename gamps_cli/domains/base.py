@@ -51,6 +51,13 @@ class Domain(ABC):
     def evaluate_return(self, policy: Policy, generator: torch.Generator) -> float:
         """Discounted return of ``policy`` on the real env (exact where possible)."""
 
+    @abstractmethod
+    def evaluation_metrics(self, policy: Policy, model: TransitionModel, train: TrajectoryBatch,
+                           validation: TrajectoryBatch | None, *, q: float, generator: torch.Generator,
+                           settings: dict | None = None) -> tuple[dict[str, float], dict]:
+        """``evaluate-gradient``'s metrics of a model fitted at ``policy`` and what they
+        are (references used, metrics that do not apply), for the evaluation's config."""
+
     def model_settings(self, settings: dict | None = None) -> dict:
         """The model-fit settings a fitted model records (and is found by)."""
         return {}

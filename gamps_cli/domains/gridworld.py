@@ -119,6 +119,12 @@ class GridworldDomain(Domain):
         _, v_S = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
         return v_S[batch.obs_NT]
 
+    def evaluation_metrics(self, policy, model, train, validation, *, q, generator=None, settings=None):
+        """Table 1's metrics (exact DP) and the Theorem 3.1 terms."""
+        from gamps_cli.evaluation import gridworld_metrics
+
+        return gridworld_metrics(self, policy, model, train, validation, q), {"references": ["oracle", "exact"]}
+
     def evaluate_return(self, policy, generator=None, settings: dict | None = None) -> float:
         """Exact J from the initial distribution (DP on the true dynamics)."""
         return float(expected_return(self.true_transitions(), self.rewards(), policy.probs(),

@@ -101,6 +101,14 @@ class MinigolfDomain(Domain):
         out[m] = v.reshape(-1, M).mean(-1)
         return out
 
+    def evaluation_metrics(self, policy, model, train, validation, *, q, generator, settings=None):
+        """Without exact DP: the model's NLLs and the cosine of its MVG with the true-dynamics one."""
+        from gamps_cli.evaluation import NOT_APPLICABLE_MC, continuous_metrics
+
+        metrics = continuous_metrics(self, policy, model, train, validation, generator)
+        return metrics, {"references": ["oracle_mc"], "not_applicable": list(NOT_APPLICABLE_MC),
+                         "why": "accuracy, Q MSE and the exact gradient need exact DP (tabular dynamics)"}
+
     def evaluate_return(self, policy, generator, settings: dict | None = None) -> float:
         """Monte Carlo return on the real env over ``eval_episodes`` episodes; every draw is
         made up front from ``generator``, so policies evaluated with the same generator
