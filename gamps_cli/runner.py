@@ -157,8 +157,11 @@ def _work(cfg: TrainConfig, batch: TrajectoryBatch, seed: int, run_id: int, chec
 
 def execute(
     store: Store, jobs: list[Job], *, workers: int = 1, on_iteration: Callable[[int, IterationRecord], None] | None = None,
+    on_done: Callable[[int, str], None] | None = None,
 ) -> list[Outcome]:
-    """Run the jobs (in process for ``workers == 1``, else in a process pool)."""
+    """Run the jobs (in process for ``workers == 1``, else in a process pool);
+    ``on_iteration(run_id, record)`` after each stored iteration, ``on_done(run_id, status)``
+    when a run ends."""
     if workers <= 0:
         raise InvalidValueError(f"--workers must be a positive integer, got {workers}")
     by_id = {j.run_id: j for j in jobs}
@@ -185,8 +188,10 @@ def execute(
                     except Diverged as e:
                         results[j.run_id] = ("failed", str(e))
                     store.set_run_status(j.run_id, *results[j.run_id])
+                    if on_done:
+                        on_done(j.run_id, results[j.run_id][0])
         else:
-            _execute_pool(jobs, batches, workers, write, results, store)
+            _execute_pool(jobs, batches, workers, write, results, store, on_done)
     except BaseException:
         for j in jobs:
             if j.run_id not in results:
@@ -200,7 +205,7 @@ class WorkerError(RuntimeError):
     """An unexpected exception in a worker process."""
 
 
-def _execute_pool(jobs, batches, workers, write, results, store) -> None:
+def _execute_pool(jobs, batches, workers, write, results, store, on_done=None) -> None:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     pool = ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init, initargs=(q,))
@@ -215,6 +220,8 @@ def _execute_pool(jobs, batches, workers, write, results, store) -> None:
             elif kind == "done":
                 results[run_id] = (a, b)
                 store.set_run_status(run_id, a, b)
+                if on_done:
+                    on_done(run_id, a)
             else:
                 raise WorkerError(f"run {run_id} crashed in its worker: {a}")
         pool.join()

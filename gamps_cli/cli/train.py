@@ -6,7 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from gamps_cli.cli.common import Format, emit_rows, err, globals_of, handle_errors, progress
+from gamps_cli.cli.common import Format, emit_rows, err, globals_of, handle_errors
 from gamps_cli.config import get_experiment
 
 
@@ -35,6 +35,44 @@ def experiment_specs(exp, *, algo=None, n=None, iterations=None, seed=None, seed
             cfg = make_config(a, exp.env, size, iters, **dict(settings))
             specs.extend(RunSpec(cfg, s, exp.name) for s in seed_list)
     return specs
+
+
+class train_progress:
+    """The training display on stderr: a bar over all iterations with its ETA, runs done /
+    total, and the latest iteration of the runs in progress (hidden off a terminal)."""
+
+    def __init__(self, name: str, jobs, total: int) -> None:
+        import sys
+
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                   TimeRemainingColumn)
+
+        self.name, self.runs, self.done_runs, self.current = name, len(jobs), 0, {}
+        self.iterations = {j.run_id: j.spec.cfg.iterations for j in jobs}
+        self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("iterations"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                            console=err, disable=not sys.stderr.isatty())
+        self.task = self.bar.add_task(self._describe(), total=total)
+
+    def _describe(self) -> str:
+        live = ", ".join(f"run {r}: k {k}/{self.iterations[r]}" for r, k in sorted(self.current.items())[:2])
+        return f"train {self.name}: runs {self.done_runs}/{self.runs} done" + (f" ({live})" if live else "")
+
+    def iteration(self, run_id: int, rec) -> None:
+        self.current[run_id] = rec.k
+        self.bar.update(self.task, advance=1, description=self._describe())
+
+    def done(self, run_id: int, status: str) -> None:
+        self.done_runs += 1
+        self.current.pop(run_id, None)
+        self.bar.update(self.task, description=self._describe())
+
+    def __enter__(self) -> "train_progress":
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.__exit__(*exc)
 
 
 @handle_errors
@@ -97,7 +135,7 @@ def train(
     if done:
         err.print(f"{len(done)} run(s) already done, skipped (--force redoes them)", highlight=False)
     total = sum(j.spec.cfg.iterations + 1 - j.start_k for j in jobs)
-    with progress(f"train {exp.name}", total) as bar:
-        outcomes = execute(store, jobs, workers=workers, on_iteration=lambda *_: bar.advance(bar.task_ids[0]))
+    with train_progress(exp.name, jobs, total) as show:
+        outcomes = execute(store, jobs, workers=workers, on_iteration=show.iteration, on_done=show.done)
     rows = [o.as_dict() for o in sorted(done + outcomes, key=lambda o: o.run_id)]
     emit_rows(rows, fmt, title="runs")
