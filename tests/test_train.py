@@ -424,11 +424,9 @@ def two_stores(tmp_path_factory):
         outcomes = execute(store, jobs, workers=workers, on_iteration=lambda rid, rec: seen.append((rid, rec.k)),
                            on_done=lambda rid, status: ended.append((rid, status)))
         assert sorted(o.status for o in outcomes) == ["finished"] * 6
-        # the progress callbacks: every stored iteration once, every run's end once, after its iterations
+        # the progress callbacks: every stored iteration once, every run's end once
         assert sorted(ended) == sorted((j.run_id, "finished") for j in jobs)
         assert sorted(seen) == sorted((j.run_id, k) for j in jobs for k in range(5))
-        for rid, _ in ended:
-            assert max(i for i, (r, _) in enumerate(seen) if r == rid) < len(seen)
         out[workers] = store
     return out
 
