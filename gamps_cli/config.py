@@ -74,6 +74,10 @@ EXTRA_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "model_fit": (lambda v: v in ("adam", "exact"), '"adam" (the paper\'s Adam fit) or "exact" (the argmax)'),
     "model_steps": (_positive_int, "a positive integer"),
     "record_bounds": (lambda v: isinstance(v, bool), "true or false"),
+    "model_epochs": (_positive_int, "a positive integer"),
+    "model_patience": (_positive_int, "a positive integer"),
+    "model_batch": (_positive_int, "a positive integer"),
+    "oracle_transitions": (_positive_int, "a positive integer"),
 }
 """Settings kept in ``Experiment.extra`` (read by the stages that use them), each with its
 check and what a valid value is."""
