@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 GAMPS  := $(BIN)/gamps
 
-.PHONY: install browser test test-slow table1 figure2 figure1 figure3-minigolf bench bench-quick regression reproduce clean
+.PHONY: install browser test test-slow table1 figure2 figure1 figure3-minigolf figure3-swimmer bench bench-quick regression reproduce clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -61,6 +61,11 @@ figure3-minigolf: $(STAMP)  ## regenerate Figure 3 (left) from scratch (fresh st
 	rm -rf gamps-results/figure3-minigolf
 	$(GAMPS) --home gamps-results/figure3-minigolf train --experiment figure3-minigolf --workers 2
 	$(GAMPS) --home gamps-results/figure3-minigolf report curves --experiment figure3-minigolf --out figures
+
+figure3-swimmer: $(STAMP)  ## Figure 3 (right), resumable: rerun after a stop continues (store under gamps-results/figure3-swimmer)
+	$(GAMPS) --home gamps-results/figure3-swimmer train --experiment figure3-swimmer --workers 2 \
+	  || $(GAMPS) --home gamps-results/figure3-swimmer train --experiment figure3-swimmer --workers 2 --resume
+	$(GAMPS) --home gamps-results/figure3-swimmer report curves --experiment figure3-swimmer --out figures
 
 figure1: $(STAMP)  ## Figure 1b/1c: empirical vs GAMPS weight heatmaps
 	$(GAMPS) collect gridworld --n 1000 --seed 0

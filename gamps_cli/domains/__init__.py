@@ -8,13 +8,14 @@ from envs import gridworld as gw
 from gamps_cli.domains.base import Domain, check_positive, data_rng
 from gamps_cli.domains.gridworld import GridworldDomain, GridworldEffectModel, adam_effect_fit
 from gamps_cli.domains.minigolf import MinigolfDomain, MinigolfTrueDynamics, RectifiedLinearGaussianModel
+from gamps_cli.domains.swimmer import SwimmerDomain
 from gamps_cli.errors import UnknownEnvError
 
-__all__ = ["Domain", "GridworldDomain", "MinigolfDomain", "GridworldEffectModel", "RectifiedLinearGaussianModel",
+__all__ = ["Domain", "GridworldDomain", "MinigolfDomain", "SwimmerDomain", "GridworldEffectModel", "RectifiedLinearGaussianModel",
            "MinigolfTrueDynamics", "adam_effect_fit", "check_positive", "data_rng", "domain_names", "get_domain"]
 
 _DOMAINS: dict[str, Domain] = {d.name: d for d in (
-    GridworldDomain(gw.V1, "gridworld"), GridworldDomain(gw.V0, "gridworld-v0"), MinigolfDomain())}
+    GridworldDomain(gw.V1, "gridworld"), GridworldDomain(gw.V0, "gridworld-v0"), MinigolfDomain(), SwimmerDomain())}
 _ALIASES = {d.env_id: d.name for d in _DOMAINS.values()} | {"gridworld-v1": "gridworld"}
 
 

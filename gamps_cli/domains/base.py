@@ -33,8 +33,9 @@ class Domain(ABC):
         """``n`` trajectories of ``policy``, all simulated at once (a loop over time only)."""
 
     @abstractmethod
-    def make_model(self) -> TransitionModel:
-        """A fresh transition model of the domain's model class."""
+    def make_model(self, settings: dict | None = None) -> TransitionModel:
+        """A fresh transition model of the domain's model class (``settings``: the run's
+        domain settings, e.g. the model's learning rate or fit method)."""
 
     @abstractmethod
     def q_values(self, policy: Policy, model: TransitionModel, batch: TrajectoryBatch,
