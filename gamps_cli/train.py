@@ -195,7 +195,9 @@ class Loop:
                 raise Diverged(f"{e} (iteration {self.k})") from None
             times["weights"] = _lap(t)
             t = time.perf_counter()
-            fit_loss = self.model.fit(batch, w).loss
+            fit = self.model.fit(batch, w)
+            fit_loss = fit.loss
+            self.metrics.update(fit_iterations=fit.iterations, fit_converged=bool(fit.converged))  # epochs / steps used
             times["fit"] = _lap(t)
             t = time.perf_counter()
             q_NT = self.domain.q_values(policy, self.model, batch, iteration_generator(self.seed, self.k, 0), self.settings)
@@ -207,7 +209,7 @@ class Loop:
                 t = time.perf_counter()
                 from gamps_cli.evaluation import bound_metrics
 
-                self.metrics = bound_metrics(self.domain, policy, self.model, cfg.q)
+                self.metrics.update(bound_metrics(self.domain, policy, self.model, cfg.q))
                 times["bounds"] = _lap(t)
             t = time.perf_counter()
             coeff = mvg_coefficients(rho_NT, q_NT, batch.mask_NT, self.domain.gamma)

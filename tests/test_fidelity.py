@@ -133,7 +133,8 @@ def test_record_bounds_stores_the_theorem_terms_per_iteration():
     plain = []
     run_loop(make_config("gamps", "gridworld", 200, 3), batch, 0, lambda rec, st: plain.append(rec))
     assert [r.ret for r in plain] == [r.ret for r in recs]  # recording does not change the run
-    assert all(r.metrics == {} for r in plain)
+    assert all(set(r.metrics) == {"fit_iterations", "fit_converged"} for r in plain[:3])  # no bound terms
+    assert all(r.metrics["fit_iterations"] == 500 for r in recs[:3])  # the paper's 500 Adam steps, recorded
 
 
 @pytest.mark.parametrize("key, value, fragment", [
