@@ -64,8 +64,9 @@ def _collect_one(store, domain, policy, n, seed, role, policy_seed, train_id, ou
         batch = domain.collect(policy, n, data_rng(seed, role))
         config = {"env": domain.env_id, "n": n, "seed": seed, "role": role, "policy_seed": policy_seed,
                   "behaviour_policy": "default", "horizon": domain.horizon}
-        row = store.add_dataset(batch, env_id=domain.env_id, seed=seed, role=role, policy_seed=policy_seed,
-                                train_id=train_id, config=config)
+        # created is False when another process stored the same dataset meanwhile (its rows are equal)
+        row, created = store.get_or_add_dataset(batch, env_id=domain.env_id, seed=seed, role=role, policy_seed=policy_seed,
+                                                train_id=train_id, config=config)
     out.append(Made("dataset", row.id, created, {"env": row.env_id, "role": role, "seed": seed,
                                                   "n_trajectories": row.n_trajectories, "n_transitions": row.n_transitions}))
     return row
@@ -99,7 +100,7 @@ def fit_models(
         row = store.find_model(ds.id, weighting, q, fit_settings)
         created = row is None
         if not created and not store.artifact_ok(row):
-            store.delete_model(row.id)  # its file is missing or corrupt: fit it again
+            store.delete_model(row.id, missing_ok=True)  # its file is missing or corrupt: fit it again
             row, created = None, True
         if created:
             batch = store.load_dataset(ds)
@@ -111,8 +112,10 @@ def fit_models(
                          else "adam+lbfgs")
             config = {"weighting": weighting, "q": q, "policy": "behaviour", "policy_seed": ds.policy_seed,
                       "optimiser": optimiser, "converged": fit.converged, **fit_settings}
-            row = store.add_model(dataset=ds, kind=model.kind, weighting=weighting, q=q, state=model.state_dict(),
-                                  fit_loss=fit.loss, fit_iterations=fit.iterations, config=config)
+            # created is False when another process stored this fit meanwhile
+            row, created = store.get_or_add_model(dataset=ds, kind=model.kind, weighting=weighting, q=q,
+                                                  state=model.state_dict(), fit_loss=fit.loss,
+                                                  fit_iterations=fit.iterations, config=config, fit_settings=fit_settings)
         out.append(Made("model", row.id, created, {"dataset_id": ds.id, "weighting": weighting, "q": q,
                                                     "fit_loss": row.fit_loss}))
         advance(f"dataset {ds.id}")

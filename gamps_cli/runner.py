@@ -1,31 +1,64 @@
-"""Running many (config, seed) training runs: planning against the store, a process
-pool for parallel seeds, and the parent as the only database writer.
+"""Running many (config, seed) training runs: planning against the store, worker
+processes for parallel seeds, and the parent as the only database writer.
 
 Every iteration is written as it completes, together with the run's checkpoint, in one
 transaction; a run's status is running, finished, failed (with its reason) or
 interrupted. All run computations use one torch thread, in process and in workers
 alike, so results are bit-identical whatever the number of workers.
+
+Lifecycle:
+
+- A run is ``running`` while a process holds its lease (store.Lease: host, pid,
+  heartbeat renewed every :data:`HEARTBEAT_SECONDS`). Another process leaves it alone:
+  a plain ``train`` reports it as being run elsewhere, ``--resume`` and ``--force``
+  refuse it, naming the owner. A run whose owner is gone (its heartbeat expired, or its
+  pid no longer exists on this host) is unfinished: ``--resume`` takes it over.
+- A run that cannot start (its dataset file is missing, its checkpoint unreadable) or
+  raises in its loop is recorded ``failed`` with the reason; the other runs go on.
+- SIGINT and SIGTERM stop the runs at the end of their current iteration (a second
+  signal stops at once): the stored iterations stay, the runs are marked
+  ``interrupted``, and :func:`execute` raises KeyboardInterrupt.
+- Worker processes die with their parent, even when it is killed with SIGKILL (Linux:
+  ``PR_SET_PDEATHSIG``; elsewhere a thread watching the parent pid). A worker that dies
+  leaves its run ``interrupted`` (``failed`` if it had stored nothing), and a new worker
+  takes the remaining runs.
 """
 
 from __future__ import annotations
 
+import collections
+import ctypes
 import multiprocessing as mp
+import os
 import signal
+import sys
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
+from multiprocessing.connection import wait as wait_ready
 from typing import Any, Callable, Iterator
 
+import sqlalchemy as sa
 import torch
 
-from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.errors import GampsError, InvalidValueError
-from gamps_cli.store import DatasetRow, Store
+from gamps_cli.store import DatasetRow, Lease, RunRow, Store
 from gamps_cli.train import Diverged, IterationRecord, TrainConfig, run_loop
+
+HEARTBEAT_SECONDS = 10.0
+"""How often the parent renews the leases of its runs (store.LEASE_SECONDS is 60)."""
+WORKER_START_FAILURES = 3
+"""Worker processes that may die before running anything before :class:`WorkerError`."""
 
 
 class ResumeError(GampsError):
-    """Nothing to resume, or unfinished runs that need --resume or --force."""
+    """Nothing to resume, unfinished runs that need --resume or --force, or runs another
+    live process holds."""
+
+
+class WorkerError(RuntimeError):
+    """Worker processes that die before they run anything."""
 
 
 @dataclass(frozen=True)
@@ -64,29 +97,47 @@ def _dataset_for(store: Store, cfg: TrainConfig, seed: int) -> DatasetRow:
     if row is None:
         domain = get_domain(cfg.env)
         batch = domain.collect(domain.behaviour_policy(cfg.policy_seed), cfg.n_trajectories, data_rng(seed, "train"))
-        row = store.add_dataset(batch, env_id=domain.env_id, seed=seed, role="train", policy_seed=cfg.policy_seed,
-                                config={"env": domain.env_id, "n": cfg.n_trajectories, "seed": seed, "role": "train",
-                                        "policy_seed": cfg.policy_seed, "behaviour_policy": "default",
-                                        "horizon": domain.horizon, "made_by": "train"})
+        row, _ = store.get_or_add_dataset(
+            batch, env_id=domain.env_id, seed=seed, role="train", policy_seed=cfg.policy_seed,
+            config={"env": domain.env_id, "n": cfg.n_trajectories, "seed": seed, "role": "train",
+                    "policy_seed": cfg.policy_seed, "behaviour_policy": "default", "horizon": domain.horizon,
+                    "made_by": "train"})
     return row
 
 
+def _held_elsewhere(spec: RunSpec, run: RunRow, lease: Lease) -> Outcome:
+    return Outcome(run.id, spec.cfg.algo, spec.cfg.n_trajectories, spec.seed, run.status,
+                   f"being run by {lease} (left alone)", True)
+
+
+def _owners(held: list[tuple[RunSpec, RunRow, Lease]]) -> str:
+    return "; ".join(f"run {r.id} by {lease}" for _, r, lease in held[:5]) + (" ..." if len(held) > 5 else "")
+
+
 def plan(store: Store, specs: list[RunSpec], *, resume: bool = False, force: bool = False) -> tuple[list[Job], list[Outcome]]:
-    """Jobs to run and the runs already done (skipped).
+    """Jobs to run (their runs leased to this process) and the runs left alone (skipped).
 
     A finished or failed (config, seed) is skipped unless ``force`` (which deletes and
-    redoes it); an unfinished one (interrupted, or left running by a crash) needs
-    ``resume`` to continue from its checkpoint, or ``force``.
+    redoes it); an unfinished one (interrupted, or left running by a process that is
+    gone) needs ``resume`` to continue from its checkpoint, or ``force``. A run another
+    live process holds is skipped (reported with its owner); ``resume`` and ``force``
+    refuse it. Of two processes planning the same new run at once, one makes it and the
+    other skips it.
     """
     if resume and force:
         raise InvalidValueError("give --resume or --force, not both")
     jobs: list[Job] = []
     done: list[Outcome] = []
-    unfinished: list[tuple[RunSpec, Any]] = []
+    unfinished: list[tuple[RunSpec, RunRow]] = []
+    held: list[tuple[RunSpec, RunRow, Lease]] = []
     new: list[RunSpec] = []
     for spec in specs:
         existing = store.find_runs(spec.cfg.hash(), spec.seed)
         if existing and force:
+            live = [(spec, r, lease) for r in existing if (lease := store.lease_holder(r))]
+            if live:
+                raise ResumeError(f"--force would delete a run another process is running ({_owners(live)}): "
+                                  "wait for it to end or stop that process")
             for r in existing:
                 store.delete_run(r.id)
             existing = []
@@ -94,26 +145,45 @@ def plan(store: Store, specs: list[RunSpec], *, resume: bool = False, force: boo
         if last is None:
             new.append(spec)
         elif last.status in ("finished", "failed"):
-            final = store.iterations_frame([last.id])
-            ret = float(final["return"].iloc[-1]) if not final.empty else None
-            done.append(Outcome(last.id, spec.cfg.algo, spec.cfg.n_trajectories, spec.seed, last.status,
-                                last.reason or "", True, ret))
+            done.append(_skipped(store, spec, last))
+        elif lease := store.lease_holder(last):
+            held.append((spec, last, lease))
         else:
             unfinished.append((spec, last))
+    if held and resume:
+        raise ResumeError(f"{len(held)} matching run(s) are being run by another live process ({_owners(held)}): "
+                          "--resume takes over only runs whose process is gone; wait for it to end or stop it")
     if unfinished and not resume:
         ids = ", ".join(str(r.id) for _, r in unfinished[:10]) + (" ..." if len(unfinished) > 10 else "")
         raise ResumeError(f"{len(unfinished)} matching run(s) are unfinished (ids {ids}): "
                           "pass --resume to continue them or --force to restart them")
     if resume and not unfinished:
         raise ResumeError("nothing to resume: no interrupted run matches these settings (drop --resume to start them)")
+    done.extend(_held_elsewhere(spec, run, lease) for spec, run, lease in held)
+    datasets = [_dataset_for(store, spec.cfg, spec.seed) for spec in new]  # the slow part, before any lease is taken
     for spec, last in unfinished:
-        jobs.append(Job(spec, last.id, store.get_dataset(last.dataset_id), last.checkpoint, last.iterations_done))
-    for spec in new:
-        ds = _dataset_for(store, spec.cfg, spec.seed)
-        run = store.add_run(algo=spec.cfg.algo, env_id=spec.cfg.env, dataset_id=ds.id, seed=spec.seed,
-                            config=spec.cfg.to_dict(), config_hash=spec.cfg.hash(), experiment=spec.experiment)
-        jobs.append(Job(spec, run.id, ds, None, 0))
+        if store.take_over_run(last):
+            jobs.append(Job(spec, last.id, store.get_dataset(last.dataset_id), last.checkpoint, last.iterations_done))
+        else:  # another --resume took it over first
+            done.append(_skipped(store, spec, store.get_run(last.id)))
+    for spec, ds in zip(new, datasets):
+        run, created = store.get_or_add_run(algo=spec.cfg.algo, env_id=spec.cfg.env, dataset_id=ds.id, seed=spec.seed,
+                                            config=spec.cfg.to_dict(), config_hash=spec.cfg.hash(),
+                                            experiment=spec.experiment)
+        if created:
+            jobs.append(Job(spec, run.id, ds, None, 0))
+        else:  # another process made it first
+            done.append(_skipped(store, spec, run))
     return jobs, done
+
+
+def _skipped(store: Store, spec: RunSpec, run: RunRow) -> Outcome:
+    """The outcome of a run this process leaves alone."""
+    if run.status == "running" and (lease := store.lease_holder(run)):
+        return _held_elsewhere(spec, run, lease)
+    frame = store.iterations_frame([run.id])
+    ret = float(frame["return"].iloc[-1]) if not frame.empty and run.status in ("finished", "failed") else None
+    return Outcome(run.id, spec.cfg.algo, spec.cfg.n_trajectories, spec.seed, run.status, run.reason or "", True, ret)
 
 
 @contextmanager
@@ -126,47 +196,91 @@ def _one_thread() -> Iterator[None]:
         torch.set_num_threads(n)
 
 
-_QUEUE = None  # the worker's end of the parent's message queue (set by _worker_init)
+class _Stop:
+    """SIGINT / SIGTERM while runs execute: the first asks the runs to stop at the end of
+    their current iteration, a second raises KeyboardInterrupt at once. The previous
+    handlers are restored on exit (nothing is installed off the main thread)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> "_Stop":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
 
 
-def _worker_init(q) -> None:
-    """Worker set-up: one torch thread; Ctrl-C is the parent's to handle (it terminates
-    the pool), so workers ignore SIGINT instead of printing tracebacks."""
-    global _QUEUE
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(1)
-    _QUEUE = q
+class _Heartbeat:
+    """A thread renewing this process's leases of its unfinished runs."""
+
+    def __init__(self, store: Store, run_ids: list[int]) -> None:
+        self.store, self.run_ids = store, set(run_ids)
+        self._lock, self._stop = threading.Lock(), threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="gamps-lease-heartbeat", daemon=True)
+
+    def drop(self, run_id: int) -> None:
+        with self._lock:
+            self.run_ids.discard(run_id)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_SECONDS):
+            with self._lock:
+                ids = sorted(self.run_ids)
+            if ids:
+                try:
+                    self.store.heartbeat(ids)
+                except sa.exc.DBAPIError:  # a locked or unreachable database: the next beat tries again
+                    pass
+
+    def __enter__(self) -> "_Heartbeat":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
-def _work(cfg: TrainConfig, batch: TrajectoryBatch, seed: int, run_id: int, checkpoint: bytes | None) -> None:
-    """Worker body: run the loop, sending every iteration, then the outcome, to the parent
-    through one queue (so the parent sees them in order)."""
-    q = _QUEUE
+def failure_reason(e: BaseException) -> str:
+    """A run's failure reason for an exception raised while it started or ran."""
+    text = str(e) if isinstance(e, (GampsError, Diverged)) else f"{type(e).__name__}: {e}"
+    return text[:1000]
 
-    def emit(rec: IterationRecord, state: bytes) -> None:
-        q.put(("iteration", run_id, rec, state))
 
-    try:
-        reason = run_loop(cfg, batch, seed, emit, checkpoint)
-        q.put(("done", run_id, "finished", reason))
-    except Diverged as e:
-        q.put(("done", run_id, "failed", str(e)))
-    except BaseException as e:  # a bug: report it to the parent, which raises it
-        q.put(("error", run_id, f"{type(e).__name__}: {e}", None))
+class _WriteFailed(Exception):
+    """Carries an exception of the parent's writing (not of the run) out of run_loop."""
 
 
 def execute(
     store: Store, jobs: list[Job], *, workers: int = 1, on_iteration: Callable[[int, IterationRecord], None] | None = None,
     on_done: Callable[[int, str], None] | None = None,
 ) -> list[Outcome]:
-    """Run the jobs (in process for ``workers == 1``, else in a process pool);
+    """Run the jobs (in process for ``workers == 1``, else in worker processes);
     ``on_iteration(run_id, record)`` after each stored iteration, ``on_done(run_id, status)``
-    when a run ends."""
+    when a run ends. On SIGINT/SIGTERM, KeyboardInterrupt or any error of the parent,
+    the runs not ended are marked interrupted and the exception is raised."""
     if workers <= 0:
         raise InvalidValueError(f"--workers must be a positive integer, got {workers}")
     by_id = {j.run_id: j for j in jobs}
-    batches = {j.run_id: store.load_dataset(j.dataset) for j in jobs}
     finals: dict[int, float] = {}
+    results: dict[int, tuple[str, str]] = {}
+    lease = _Heartbeat(store, list(by_id))
 
     def write(run_id: int, rec: IterationRecord, state: bytes) -> None:
         done = rec.k + 1 if rec.grad_norm is not None else rec.k
@@ -176,54 +290,189 @@ def execute(
         if on_iteration:
             on_iteration(run_id, rec)
 
-    results: dict[int, tuple[str, str]] = {}
+    def end(run_id: int, status: str, reason: str) -> None:
+        if not store.end_run(run_id, status, reason):
+            raise store._lease_lost(run_id)
+        results[run_id] = (status, reason)
+        lease.drop(run_id)
+        if on_done:
+            on_done(run_id, status)
+
     try:
-        if workers == 1 or len(jobs) <= 1:
-            with _one_thread():
-                for j in jobs:
-                    try:
-                        reason = run_loop(j.spec.cfg, batches[j.run_id], j.spec.seed,
-                                          lambda rec, st, rid=j.run_id: write(rid, rec, st), j.checkpoint)
-                        results[j.run_id] = ("finished", reason)
-                    except Diverged as e:
-                        results[j.run_id] = ("failed", str(e))
-                    store.set_run_status(j.run_id, *results[j.run_id])
-                    if on_done:
-                        on_done(j.run_id, results[j.run_id][0])
-        else:
-            _execute_pool(jobs, batches, workers, write, results, store, on_done)
+        with _Stop() as stop, lease:
+            if workers == 1 or len(jobs) <= 1:
+                with _one_thread():
+                    _execute_here(store, jobs, write, end, stop)
+            else:
+                _execute_pool(store, jobs, workers, write, end, stop)
     except BaseException:
         for j in jobs:
-            if j.run_id not in results:
-                store.set_run_status(j.run_id, "interrupted", "interrupted before its last iteration")
+            if j.run_id not in results:  # only where this process still holds the run
+                store.end_run(j.run_id, "interrupted", "interrupted before its last iteration")
         raise
     return [Outcome(rid, by_id[rid].spec.cfg.algo, by_id[rid].spec.cfg.n_trajectories, by_id[rid].spec.seed,
                     status, reason, False, finals.get(rid)) for rid, (status, reason) in results.items()]
 
 
-class WorkerError(RuntimeError):
-    """An unexpected exception in a worker process."""
+def _execute_here(store: Store, jobs: list[Job], write, end, stop: _Stop) -> None:
+    for j in jobs:
+        def emit(rec: IterationRecord, state: bytes, rid: int = j.run_id) -> None:
+            try:
+                write(rid, rec, state)
+            except Exception as e:
+                raise _WriteFailed() from e
+            stop.check()
+
+        try:
+            batch = store.load_dataset(j.dataset)
+            status, reason = "finished", run_loop(j.spec.cfg, batch, j.spec.seed, emit, j.checkpoint)
+        except _WriteFailed as e:
+            raise e.__cause__ from None
+        except Exception as e:  # the run's own failure (Diverged, a missing file, a bug): recorded, the others go on
+            status, reason = "failed", failure_reason(e)
+        end(j.run_id, status, reason)
 
 
-def _execute_pool(jobs, batches, workers, write, results, store, on_done=None) -> None:
+# ---------------------------------------------------------------------------- worker processes
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this process end when its parent does, however the parent ends."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    else:
+        def watch() -> None:
+            while os.getppid() == parent_pid:
+                threading.Event().wait(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="gamps-parent-watch", daemon=True).start()
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(1)
+
+
+def _worker_main(conn, parent_pid: int) -> None:
+    """A worker: dies with its parent; leaves SIGINT/SIGTERM to the parent (which stops
+    it at an iteration boundary); runs the jobs it is sent, sending every iteration, then
+    the outcome, back through its own pipe (no lock shared with other workers)."""
+    _die_with_parent(parent_pid)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    conn.send(("ready",))
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        cfg, batch, seed, run_id, checkpoint = job
+        try:
+            reason = run_loop(cfg, batch, seed, lambda rec, st: conn.send(("iteration", run_id, rec, st)), checkpoint)
+            msg = ("done", run_id, "finished", reason)
+        except Exception as e:
+            msg = ("done", run_id, "failed", failure_reason(e))
+        conn.send(msg)
+        conn.send(("ready",))
+
+
+class _Worker:
+    """A worker process and the parent's end of its pipe."""
+
+    def __init__(self, ctx) -> None:
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_worker_main, args=(child, os.getpid()), name="gamps-worker", daemon=True)
+        self.process.start()
+        child.close()
+        self.job: Job | None = None
+        self.stored = False  # an iteration of its current job was stored
+        self.stopped = False
+
+    def stop(self) -> None:
+        self.stopped = True
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(5)
+        self.conn.close()
+
+
+def _execute_pool(store: Store, jobs: list[Job], workers: int, write, end, stop: _Stop) -> None:
+    """The jobs in up to ``workers`` processes; the parent writes what they send."""
     ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    pool = ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init, initargs=(q,))
-    try:
-        for j in jobs:
-            pool.apply_async(_work, (j.spec.cfg, batches[j.run_id], j.spec.seed, j.run_id, j.checkpoint))
-        pool.close()
-        while len(results) < len(jobs):
-            kind, run_id, a, b = q.get()
-            if kind == "iteration":
-                write(run_id, a, b)
-            elif kind == "done":
-                results[run_id] = (a, b)
-                store.set_run_status(run_id, a, b)
-                if on_done:
-                    on_done(run_id, a)
+    pending = collections.deque(jobs)
+    remaining = {j.run_id for j in jobs}
+    live: list[_Worker] = []
+    start_failures = 0
+
+    def finish(run_id: int, status: str, reason: str) -> None:
+        end(run_id, status, reason)
+        remaining.discard(run_id)
+
+    def dispatch(w: _Worker) -> None:
+        while pending and not stop.requested:
+            j = pending.popleft()
+            try:
+                batch = store.load_dataset(j.dataset)
+            except Exception as e:  # the run cannot start: recorded, the others go on
+                finish(j.run_id, "failed", failure_reason(e))
+                continue
+            w.job, w.stored = j, False
+            w.conn.send((j.spec.cfg, batch, j.spec.seed, j.run_id, j.checkpoint))
+            return
+        w.conn.send(None)  # nothing left for it: it exits
+
+    def handle(w: _Worker, msg) -> None:
+        if msg[0] == "ready":
+            dispatch(w)
+        elif msg[0] == "iteration":
+            _, run_id, rec, state = msg
+            write(run_id, rec, state)
+            w.stored = True
+            if stop.requested:  # at an iteration boundary: stop it here
+                w.job = None
+                w.stop()
+        else:
+            _, run_id, status, reason = msg
+            w.job = None
+            finish(run_id, status, reason)
+
+    def died(w: _Worker) -> None:
+        nonlocal start_failures
+        code = w.process.exitcode
+        w.stop()
+        if w.job is not None and not stop.requested:
+            how = f"signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
+            if w.stored or w.job.start_k > 0:
+                finish(w.job.run_id, "interrupted", f"its worker process died ({how}): --resume continues it")
             else:
-                raise WorkerError(f"run {run_id} crashed in its worker: {a}")
-        pool.join()
+                finish(w.job.run_id, "failed", f"its worker process died ({how}) before its first iteration was stored")
+        elif code != 0 and not stop.requested:
+            start_failures += 1
+            if start_failures > WORKER_START_FAILURES:
+                raise WorkerError(f"worker processes die before running anything (last: exit code {code})")
+
+    try:
+        live.extend(_Worker(ctx) for _ in range(min(workers, len(jobs))))
+        while remaining:
+            if stop.requested and all(w.job is None for w in live):
+                raise KeyboardInterrupt
+            wait_ready([w.conn for w in live] + [w.process.sentinel for w in live], timeout=0.5)
+            for w in list(live):
+                try:
+                    while not w.stopped and w.conn.poll():
+                        handle(w, w.conn.recv())
+                except (EOFError, OSError):  # its end of the pipe closed: it died
+                    pass
+                if not w.stopped and not w.process.is_alive():
+                    died(w)
+                if w.stopped:
+                    live.remove(w)
+            if not stop.requested:
+                live.extend(_Worker(ctx) for _ in range(min(workers, len(pending)) - len(live)))
     finally:
-        pool.terminate()
+        for w in live:
+            w.stop()

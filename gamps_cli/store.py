@@ -8,6 +8,20 @@
   torch files (``models/``), checkpoints (``checkpoints/``). Each is written to a
   temporary file and renamed into place (never half-written); its sha256 is kept in the
   database and checked when the file is read back.
+- Identity: the database holds at most one dataset per (env, N, seed, role, policy
+  seed, training set), one model per (dataset, fit key), one evaluation per model and
+  one run per (config, seed): unique indexes (NULLs folded by ``coalesce``, since SQL
+  treats NULLs as distinct), and ``get_or_add_*`` insert or return the row another
+  process inserted first.
+- Concurrency: many processes may write at once. SQLite runs in WAL mode with a busy
+  timeout; every write transaction takes the write lock when it begins (``BEGIN
+  IMMEDIATE``: it never has to upgrade a read lock, which SQLite refuses under
+  contention) and is retried with exponential backoff while the database is locked.
+  Schema creation and each migration step run under that lock and re-check the version
+  inside it, so two processes opening one store never both create or migrate it.
+- Runs under way hold a lease (owner host and pid, heartbeat time): iterations and the
+  final status are written only by the lease holder; :meth:`Store.lease_holder` tells
+  whether another live process holds a run.
 """
 
 from __future__ import annotations
@@ -19,12 +33,16 @@ import io
 import json
 import os
 import platform
+import random
 import subprocess
 import tempfile
+import time
+from collections import defaultdict
 from contextlib import contextmanager
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 import pandas as pd
 import pyarrow as pa
@@ -32,17 +50,44 @@ import pyarrow.parquet as pq
 import sqlalchemy as sa
 import torch
 from sqlalchemy import JSON, ForeignKey, String, event
-from sqlalchemy.exc import DatabaseError, OperationalError
+from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 import gamps_cli
 from gamps_cli.data import TrajectoryBatch
-from gamps_cli.errors import CorruptArtifactError, NotFoundError, SchemaError
+from gamps_cli.errors import CorruptArtifactError, GampsError, NotFoundError, SchemaError
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Version of the tables; older stores are upgraded in place by :data:`MIGRATIONS`."""
+SCHEMA_SINCE = "0.1.0"
+"""The first gamps release that reads and writes schema :data:`SCHEMA_VERSION` (recorded in
+every store, so that an older gamps can name the release to install). Bump it with the schema."""
 DEFAULT_HOME = "gamps-results"
 DB_FILENAME = "gamps.db"
+BUSY_TIMEOUT = 10.0
+"""Seconds SQLite waits for a lock before a statement fails with ``database is locked``."""
+LOCK_RETRIES = 8
+"""Retries of a transaction that failed on a locked database (backoff 0.05 s, doubling to 2 s)."""
+LEASE_SECONDS = 60.0
+"""A run's lease expires this long after its last heartbeat (the runner beats every 10 s)."""
+
+T = TypeVar("T")
+
+
+class DuplicateError(GampsError):
+    """A row whose identity (e.g. a run's config and seed) the store already holds."""
+
+
+class LeaseLostError(GampsError):
+    """A run that another process took over while this one was running it."""
+
+
+class StoreBusyError(GampsError):
+    """The database stayed locked through every retry."""
+
+
+class _NotHeld(Exception):
+    """Inside a transaction: the run is not leased to this process (rolls it back)."""
 
 
 def utcnow() -> dt.datetime:
@@ -100,6 +145,8 @@ class Meta(Base):
 class DatasetRow(Provenance, Base):
     __tablename__ = "datasets"
     # A validation set belongs to one training set (train_id); training sets have none.
+    # (This constraint does not hold for training sets, whose train_id is NULL: the
+    # identity is the index uq_datasets_identity below, schema 4.)
     __table_args__ = (sa.UniqueConstraint("env_id", "n_trajectories", "seed", "role", "policy_seed", "train_id"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     env_id: Mapped[str] = mapped_column(String(80), index=True)
@@ -124,6 +171,7 @@ class ModelRow(Provenance, Base):
     fit_iterations: Mapped[int]
     path: Mapped[str] = mapped_column(String(512), default="")
     sha256: Mapped[str] = mapped_column(String(64), default="")
+    fit_key: Mapped[str] = mapped_column(String(64), server_default="")  # schema 4: see fit_key()
 
 
 class EvaluationRow(Provenance, Base):
@@ -147,6 +195,10 @@ class RunRow(Provenance, Base):
     iterations_done: Mapped[int] = mapped_column(default=0)
     checkpoint: Mapped[bytes | None] = mapped_column(sa.LargeBinary)  # torch.save of the loop state, written with its iteration
     finished_at: Mapped[dt.datetime | None]
+    # schema 4: the lease of a running run (NULL when no process runs it)
+    lease_host: Mapped[str | None] = mapped_column(String(255))
+    lease_pid: Mapped[int | None]
+    heartbeat_at: Mapped[dt.datetime | None]
 
 
 class IterationRow(Base):
@@ -162,6 +214,26 @@ class IterationRow(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
+# Schema 4: the identity of each kind of row. Nullable columns are folded by coalesce (ids
+# and seeds are >= 0, so 0 / -1 never stand for a real value): a plain UNIQUE treats
+# NULLs as distinct, and would let any number of training sets (train_id NULL) repeat.
+IDENTITY_INDEXES = (
+    sa.Index("uq_datasets_identity", DatasetRow.env_id, DatasetRow.n_trajectories, sa.func.coalesce(DatasetRow.seed, -1),
+             DatasetRow.role, DatasetRow.policy_seed, sa.func.coalesce(DatasetRow.train_id, 0), unique=True),
+    sa.Index("uq_models_identity", ModelRow.dataset_id, ModelRow.fit_key, unique=True),
+    sa.Index("uq_evaluations_model", EvaluationRow.model_id, unique=True),
+    sa.Index("uq_runs_identity", RunRow.config_hash, sa.func.coalesce(RunRow.seed, -1), unique=True),
+)
+
+
+def fit_key(weighting: str, q: float, fit_settings: dict[str, Any] | None) -> str:
+    """The identity of a model among its dataset's: weighting, q (not for ML, whose weights
+    do not depend on it) and the model-fit settings (sha256 of their canonical JSON).
+    Migration 3 -> 4 computes it for older rows: changing it needs a new migration."""
+    key = {"weighting": weighting, "q": None if weighting == "ml" else float(q), "fit": fit_settings or {}}
+    return hashlib.sha256(to_json(key).encode()).hexdigest()
+
+
 def _migrate_1_to_2(conn) -> None:
     """Schema 2 adds ``iterations.metrics`` (JSON, per-iteration metrics such as the
     Theorem 3.1 bound terms along a run)."""
@@ -174,8 +246,108 @@ def _migrate_2_to_3(conn) -> None:
         conn.execute(sa.text(f"ALTER TABLE {table} ADD COLUMN host VARCHAR(255)"))
 
 
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
-"""``MIGRATIONS[v]`` upgrades a store of schema ``v`` to ``v + 1`` (named, versioned, each in one transaction)."""
+# Keys of a schema-3 model config that are not model-fit settings (the rest are).
+_MODEL_CONFIG_NOT_SETTINGS = ("weighting", "q", "policy", "policy_seed", "optimiser", "converged")
+
+
+def _migrate_3_to_4(conn) -> None:
+    """Schema 4: identity constraints and run leases.
+
+    - Adds ``models.fit_key`` (computed from each model's weighting, q and config),
+      ``runs.lease_host``, ``runs.lease_pid`` and ``runs.heartbeat_at`` (NULL: no
+      process holds an older run).
+    - Merges the duplicates that concurrent processes of schema <= 3 could make (their
+      data are a function of their identity, so the copies are equal): per dataset
+      identity the oldest row is kept and the models, runs, evaluations and validation
+      sets of the others are pointed at it; then per model identity the oldest model
+      (evaluations re-pointed), per model the latest evaluation (an evaluation replaces
+      the earlier one), per (config, seed) the most advanced run (finished, then failed,
+      then most iterations, then the latest) with its iterations. The files of removed
+      rows stay on disk, unreferenced; ``gamps_meta.migration_4_merged`` counts them.
+    - Creates the unique indexes :data:`IDENTITY_INDEXES`.
+
+    Safe to rerun on a store whose columns or indexes it already added.
+    """
+    present = {t: {c["name"] for c in sa.inspect(conn).get_columns(t)} for t in ("models", "runs")}
+    for table, column, type_ in (("models", "fit_key", String(64)), ("runs", "lease_host", String(255)),
+                                 ("runs", "lease_pid", sa.Integer()), ("runs", "heartbeat_at", sa.DateTime())):
+        if column not in present[table]:
+            ddl = type_.compile(dialect=conn.dialect) + (" NOT NULL DEFAULT ''" if column == "fit_key" else "")
+            conn.execute(sa.text(f"ALTER TABLE {table} ADD COLUMN {column} {ddl}"))
+    insp = sa.inspect(conn)
+    ds, mo, ev, ru, it = (sa.table(n, *(sa.column(c["name"]) for c in insp.get_columns(n)))
+                          for n in ("datasets", "models", "evaluations", "runs", "iterations"))
+    merged: dict[str, int] = defaultdict(int)
+
+    def drop(table, row_id: int, repoint) -> None:
+        for t, col, keep in repoint:
+            conn.execute(sa.update(t).where(t.c[col] == row_id).values({col: keep}))
+        if table is ru:
+            conn.execute(sa.delete(it).where(it.c.run_id == row_id))
+        conn.execute(sa.delete(table).where(table.c.id == row_id))
+        merged[table.name] += 1
+
+    def groups_of(rows, key) -> list[list[int]]:
+        out = defaultdict(list)
+        for r in rows:
+            out[key(r)].append(r.id)
+        return [ids for ids in out.values() if len(ids) > 1]
+
+    def merge_dataset(dup: int, keep: int) -> None:
+        # Its validation sets join the kept set's equal ones, or move over (the schema-1
+        # UNIQUE on (..., train_id) forbids two equal ones under one training set).
+        twins = {(r.env_id, r.n_trajectories, r.seed, r.role, r.policy_seed): r.id
+                 for r in conn.execute(sa.select(ds).where(ds.c.train_id == keep))}
+        for v in conn.execute(sa.select(ds).where(ds.c.train_id == dup)).all():
+            twin = twins.get((v.env_id, v.n_trajectories, v.seed, v.role, v.policy_seed))
+            if twin is None:
+                conn.execute(sa.update(ds).where(ds.c.id == v.id).values(train_id=keep))
+            else:
+                merge_dataset(v.id, twin)
+        drop(ds, dup, [(mo, "dataset_id", keep), (ru, "dataset_id", keep), (ev, "validation_id", keep)])
+
+    rows = conn.execute(sa.select(ds).where(ds.c.train_id.is_(None)).order_by(ds.c.id)).all()
+    for ids in groups_of(rows, lambda r: (r.env_id, r.n_trajectories, r.seed, r.role, r.policy_seed)):
+        for dup in ids[1:]:
+            merge_dataset(dup, ids[0])
+    for r in conn.execute(sa.select(mo.c.id, mo.c.weighting, mo.c.q, mo.c.config)).all():
+        config = r.config if isinstance(r.config, dict) else json.loads(r.config or "{}")
+        settings = {k: v for k, v in config.items() if k not in _MODEL_CONFIG_NOT_SETTINGS}
+        conn.execute(sa.update(mo).where(mo.c.id == r.id).values(fit_key=fit_key(r.weighting, r.q, settings)))
+    rows = conn.execute(sa.select(mo.c.id, mo.c.dataset_id, mo.c.fit_key).order_by(mo.c.id)).all()
+    for ids in groups_of(rows, lambda r: (r.dataset_id, r.fit_key)):
+        for dup in ids[1:]:
+            drop(mo, dup, [(ev, "model_id", ids[0])])
+    rows = conn.execute(sa.select(ev.c.id, ev.c.model_id).order_by(ev.c.id)).all()
+    for ids in groups_of(rows, lambda r: r.model_id):
+        for dup in ids[:-1]:  # the latest evaluation stays
+            drop(ev, dup, [])
+    rows = conn.execute(sa.select(ru.c.id, ru.c.config_hash, ru.c.seed, ru.c.status, ru.c.iterations_done)).all()
+    rank = {r.id: (r.status == "finished", r.status == "failed", r.iterations_done, r.id) for r in rows}
+    for ids in groups_of(rows, lambda r: (r.config_hash, r.seed)):
+        best = max(ids, key=rank.__getitem__)
+        for dup in ids:
+            if dup != best:
+                drop(ru, dup, [])
+    if merged:
+        meta = Meta.__table__
+        conn.execute(sa.delete(meta).where(meta.c.key == "migration_4_merged"))
+        conn.execute(sa.insert(meta).values(key="migration_4_merged", value=to_json(dict(merged))))
+    for index in IDENTITY_INDEXES:
+        conn.execute(sa.schema.CreateIndex(index, if_not_exists=True))
+
+
+MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4}
+"""``MIGRATIONS[v]`` upgrades a store of schema ``v`` to ``v + 1`` (named, versioned, each in
+one transaction under the write lock). gamps keeps its migrations in code rather than
+Alembic: each step is a few statements, SQLite's ALTER TABLE needs hand-written steps
+either way, and the store stays one dependency lighter."""
+
+COLUMNS_SINCE = {("iterations", "metrics"): 2, **{(t, "host"): 3 for t in ("datasets", "models", "evaluations", "runs")},
+                 ("models", "fit_key"): 4, ("runs", "lease_host"): 4, ("runs", "lease_pid"): 4, ("runs", "heartbeat_at"): 4}
+"""The schema version that added a column (the others exist since schema 1)."""
+REPEATABLE_MIGRATIONS = {3}
+"""Migrations that may be rerun on a store that already has some of what they add."""
 
 
 def fitted_with(model: ModelRow, fit_settings: dict[str, Any] | None) -> bool:
@@ -225,11 +397,58 @@ def resolve_location(db: str | None = None, home: str | os.PathLike | None = Non
     return url, home_path
 
 
+@dataclass(frozen=True, kw_only=True)
+class Lease:
+    """The live process that holds a running run."""
+
+    host: str
+    """Its host (``platform.node()``)."""
+    pid: int
+    """Its process id on that host."""
+    age: float
+    """Seconds since its last heartbeat."""
+
+    def __str__(self) -> str:
+        return f"host {self.host} pid {self.pid} (heartbeat {self.age:.0f} s ago)"
+
+
+def this_process() -> tuple[str, int]:
+    """The lease owner this process writes: (host, pid)."""
+    return platform.node(), os.getpid()
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether this host runs a process with this pid (a zombie counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[-1].split()[0] != "Z"
+
+
+_jitter = random.Random()  # backoff jitter (not the global random stream)
+
+
+def _is_lock_error(e: OperationalError) -> bool:
+    """SQLite's busy/locked errors; PostgreSQL's serialization failure, deadlock and lock timeout."""
+    msg = str(getattr(e, "orig", e)).lower()
+    return ("database is locked" in msg or "database table is locked" in msg or "database is busy" in msg
+            or getattr(getattr(e, "orig", None), "pgcode", None) in ("40001", "40P01", "55P03"))
+
+
 class Store:
     """The results database and artifact directory of one installation."""
 
-    def __init__(self, url: str, home: Path) -> None:
+    def __init__(self, url: str, home: Path, *, busy_timeout: float = BUSY_TIMEOUT) -> None:
         self.url, self.home = url, Path(home)
+        self.lock_retries = 0
+        """Transactions this Store retried because the database was locked."""
         try:
             self.home.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -239,8 +458,11 @@ class Store:
         except (sa.exc.ArgumentError, ImportError, ValueError) as e:
             raise SchemaError(f"cannot open database URL {url!r}: {e}; give a SQLAlchemy URL such as sqlite:///gamps.db") from None
         if self.engine.dialect.name == "sqlite":
-            event.listen(self.engine, "connect", _sqlite_pragmas)
-        self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+            event.listen(self.engine, "connect", functools.partial(_sqlite_connect, busy_ms=int(busy_timeout * 1000)))
+            event.listen(self.engine, "begin", _sqlite_begin)
+        self._writer = self.engine.execution_options(gamps_write=True)  # SQLite: BEGIN IMMEDIATE
+        self._sessions = sessionmaker(self._writer, expire_on_commit=False)
+        self._readers = sessionmaker(self.engine, expire_on_commit=False)
         self._check_schema()
 
     @classmethod
@@ -250,25 +472,31 @@ class Store:
 
     # -- schema ---------------------------------------------------------------
     def _check_schema(self) -> None:
-        try:
-            names = set(sa.inspect(self.engine).get_table_names())
-        except (DatabaseError, OperationalError) as e:
-            msg = str(getattr(e, "orig", e)).splitlines()[0]
-            raise SchemaError(f"database {self.url!r} cannot be read ({msg}): point --db/GAMPS_DB at a gamps store or a new file") from None
-        ours = set(Base.metadata.tables)
+        """Create a new store, upgrade an older one, or refuse -- without writing to a
+        database that is not a gamps store."""
+        names = self._object_names()
         if not names:
-            Base.metadata.create_all(self.engine)
-            with self.session() as s:
-                s.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
-            return
+            self._retrying(self._create)
+            names = self._object_names()
         if "gamps_meta" not in names:
             raise SchemaError(
                 f"database {self.url!r} is not a gamps store (it has tables {sorted(names)[:5]}): use a new --db path"
             )
-        with self.session() as s:
-            row = s.get(Meta, "schema_version")
-        raw = row.value if row else None
+        meta = self._meta()
+        raw = meta.get("schema_version")
         version = int(raw) if raw is not None and raw.isdigit() else raw
+        if isinstance(version, int) and version > SCHEMA_VERSION:
+            need = meta.get("min_gamps_version")
+            fix = (f"install gamps >= {need} (pip install 'gamps>={need}')" if need
+                   else "install the newer gamps release that wrote it")
+            raise SchemaError(f"database {self.url!r} has schema version {version}, newer than this gamps "
+                              f"{gamps_cli.__version__} reads (schema {SCHEMA_VERSION}): {fix}, or use another --db path")
+        ours = set(Base.metadata.tables)
+        if not ours <= names:
+            raise SchemaError(
+                f"database {self.url!r} lacks the tables {', '.join(sorted(ours - names))}: it is damaged; "
+                "restore it from a copy or start a new store (a new --db path)"
+            )
         if isinstance(version, int) and version < SCHEMA_VERSION and all(v in MIGRATIONS for v in range(version, SCHEMA_VERSION)):
             self._migrate(version)
             version = SCHEMA_VERSION
@@ -277,25 +505,151 @@ class Store:
                 f"database {self.url!r} has schema version {version!r}, this gamps expects {SCHEMA_VERSION}: "
                 "use a store made by this version (a new --db path) or the matching gamps release"
             )
-        if not ours <= names:
-            raise SchemaError(
-                f"database {self.url!r} lacks the tables {', '.join(sorted(ours - names))}: it is damaged; "
-                "restore it from a copy or start a new store (a new --db path)"
-            )
+        self._check_columns(version)
+        self._use_wal()
 
-    def _migrate(self, version: int) -> None:
-        """Upgrade an older store step by step; each step and its version bump commit together."""
-        for v in range(version, SCHEMA_VERSION):
-            with self.engine.begin() as conn:
-                MIGRATIONS[v](conn)
-                conn.execute(sa.update(Meta.__table__).where(Meta.__table__.c.key == "schema_version").values(value=str(v + 1)))
+    def _object_names(self) -> set[str]:
+        """Tables and views of the database (read only)."""
+        try:
+            with self.engine.connect() as conn:
+                insp = sa.inspect(conn)
+                return set(insp.get_table_names()) | set(insp.get_view_names())
+        except (DatabaseError, OperationalError) as e:
+            msg = str(getattr(e, "orig", e)).splitlines()[0]
+            raise SchemaError(f"database {self.url!r} cannot be read ({msg}): point --db/GAMPS_DB at a gamps store or a new file") from None
+
+    def _meta(self) -> dict[str, str]:
+        with self.reading() as s:
+            return {m.key: m.value for m in s.scalars(sa.select(Meta))}
 
     @contextmanager
+    def _schema_transaction(self) -> Iterator[sa.Connection]:
+        """A transaction that holds the database's write lock from its start, so that
+        what it reads (is the store there? its version?) stays true until it commits."""
+        with self._writer.begin() as conn:
+            if self.engine.dialect.name == "postgresql":
+                conn.execute(sa.text("SELECT pg_advisory_xact_lock(7270343)"))  # 'gamps' schema lock
+            yield conn
+
+    def _create(self) -> None:
+        with self._schema_transaction() as conn:
+            if sa.inspect(conn).get_table_names():
+                return  # another process made it first (or another program's tables: refused next)
+            Base.metadata.create_all(conn)
+            conn.execute(sa.insert(Meta.__table__), [{"key": "schema_version", "value": str(SCHEMA_VERSION)},
+                                                     {"key": "min_gamps_version", "value": SCHEMA_SINCE}])
+
+    def _migrate(self, version: int) -> None:
+        """Upgrade an older store step by step; each step and its version bump commit
+        together, under the write lock, after re-reading the version (so that of two
+        processes opening one store, one migrates and the other sees it done)."""
+        meta = Meta.__table__
+
+        def step(v: int) -> None:
+            with self._schema_transaction() as conn:
+                now = conn.execute(sa.select(meta.c.value).where(meta.c.key == "schema_version")).scalar()
+                if now != str(v):
+                    return
+                MIGRATIONS[v](conn)
+                conn.execute(sa.update(meta).where(meta.c.key == "schema_version").values(value=str(v + 1)))
+                if v + 1 == SCHEMA_VERSION:
+                    conn.execute(sa.delete(meta).where(meta.c.key == "min_gamps_version"))
+                    conn.execute(sa.insert(meta).values(key="min_gamps_version", value=SCHEMA_SINCE))
+
+        for v in range(version, SCHEMA_VERSION):
+            self._retrying(lambda v=v: step(v))
+
+    def _check_columns(self, version: int) -> None:
+        """Every column of the tables exists; a missing one names the migration that adds it."""
+        with self.engine.connect() as conn:
+            insp = sa.inspect(conn)
+            have = {t: {c["name"] for c in insp.get_columns(t)} for t in Base.metadata.tables}
+        for table in Base.metadata.sorted_tables:
+            for column in table.columns:
+                if column.name in have[table.name]:
+                    continue
+                name = f"{table.name}.{column.name}"
+                since = COLUMNS_SINCE.get((table.name, column.name))
+                if since is None:
+                    raise SchemaError(f"database {self.url!r} lacks column {name} (there since schema 1): it is damaged; "
+                                      "restore it from a copy or start a new store (a new --db path)")
+                fix = (f"set its schema_version to {since - 1} (UPDATE gamps_meta SET value = '{since - 1}' WHERE key = "
+                       f"'schema_version') so that gamps reruns that migration, or restore it from a copy"
+                       if since - 1 in REPEATABLE_MIGRATIONS else
+                       "restore it from a copy, or add the column as that migration does (gamps_cli.store.MIGRATIONS)")
+                raise SchemaError(f"database {self.url!r} lacks column {name}, which migration {since - 1} -> {since} "
+                                  f"({MIGRATIONS[since - 1].__name__}) adds, though it says schema {version}: {fix}")
+
+    def _use_wal(self) -> None:
+        """SQLite: WAL journal (readers never block the writer), set once the database is
+        known to be a gamps store. It persists in the file."""
+        if self.engine.dialect.name != "sqlite" or self.engine.url.database in (None, "", ":memory:"):
+            return
+
+        def switch() -> None:
+            raw = self.engine.raw_connection()
+            try:
+                cur = raw.cursor()
+                if cur.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                    cur.execute("PRAGMA journal_mode=WAL")
+                cur.close()
+            finally:
+                raw.close()
+
+        self._retrying(switch)
+
+    # -- transactions -----------------------------------------------------------
+    @contextmanager
     def session(self) -> Iterator[Session]:
-        """A transaction: committed on success, rolled back on any error."""
+        """A write transaction (it holds the write lock from its start): committed on
+        success, rolled back on any error."""
         with self._sessions() as s:
             with s.begin():
                 yield s
+
+    @contextmanager
+    def reading(self) -> Iterator[Session]:
+        """A read-only transaction: it never blocks writers."""
+        with self._readers() as s:
+            with s.begin():
+                yield s
+
+    def _retrying(self, fn: Callable[[], T]) -> T:
+        """``fn()``, run again with exponential backoff while the database is locked."""
+        delay = 0.05
+        for attempt in range(LOCK_RETRIES + 1):
+            try:
+                return fn()
+            except OperationalError as e:
+                if not _is_lock_error(e):
+                    raise
+                if attempt == LOCK_RETRIES:
+                    msg = str(getattr(e, "orig", e)).splitlines()[0]
+                    raise StoreBusyError(f"database {self.url!r} stayed locked through {LOCK_RETRIES} retries ({msg}): "
+                                         "another process holds a long write transaction; retry when it ends") from None
+                self.lock_retries += 1
+                time.sleep(delay * (0.5 + _jitter.random()))
+                delay = min(2 * delay, 2.0)
+        raise AssertionError("unreachable")
+
+    def _write(self, fn: Callable[[Session], T]) -> T:
+        """``fn(session)`` in one write transaction, retried while the database is locked."""
+        def attempt() -> T:
+            with self.session() as s:
+                return fn(s)
+
+        return self._retrying(attempt)
+
+    def _get_or_add(self, insert: Callable[[Session], T], find: Callable[[], T | None]) -> tuple[T, bool]:
+        """Insert a row (``insert``), or, when another process inserted its identity first,
+        the row it inserted (``find``); and whether it is new."""
+        try:
+            return self._write(insert), True
+        except IntegrityError:
+            row = find()
+            if row is None:  # another constraint (a foreign key): not a duplicate
+                raise
+            return row, False
 
     # -- artifacts ------------------------------------------------------------
     def artifact_path(self, rel: str) -> Path:
@@ -311,40 +665,14 @@ class Store:
             raise CorruptArtifactError(f"{what} file {path} fails its sha256 check (modified or corrupt): delete it and rerun the stage that made it")
         return data
 
-    # -- datasets -------------------------------------------------------------
-    def find_dataset(self, env_id: str, n: int, seed: int, role: str, policy_seed: int,
-                     train_id: int | None = None) -> DatasetRow | None:
-        """The dataset with these settings (a validation set: the one of training set ``train_id``)."""
-        q = sa.select(DatasetRow).where(
-            DatasetRow.env_id == env_id, DatasetRow.n_trajectories == n, DatasetRow.seed == seed,
-            DatasetRow.role == role, DatasetRow.policy_seed == policy_seed,
-        )
-        if role == "validation":
-            q = q.where(DatasetRow.train_id == train_id)
-        with self.session() as s:
-            return s.scalars(q.order_by(DatasetRow.id)).first()
-
-    def add_dataset(
-        self, batch: TrajectoryBatch, *, env_id: str, seed: int, role: str, policy_seed: int,
-        train_id: int | None = None, config: dict[str, Any] | None = None,
-    ) -> DatasetRow:
-        """Insert the row, write the Parquet file atomically, record its sha256 -- in one
-        transaction (a failure leaves neither row nor file)."""
-        row = DatasetRow(
-            env_id=env_id, role=role, n_trajectories=batch.n_trajectories, n_transitions=batch.n_transitions,
-            seed=seed, policy_seed=policy_seed, train_id=train_id, config=config or {},
-        )
-        short = env_id.split("/")[-1]
-        return self._insert_with_artifact(
-            row, self.dataset_bytes(batch),
-            lambda r: f"datasets/{r.id:06d}-{short}-n{batch.n_trajectories}-seed{seed}-{role}.parquet")
-
-    def _insert_with_artifact(self, row, data: bytes, path_of):
-        """Insert ``row``, write ``data`` atomically to ``path_of(row)`` (which may use the
-        new id) and record its sha256, in one transaction: a failure leaves neither."""
-        with self.session() as s:
+    def _inserting_with_artifact(self, make_row: Callable[[], Any], data: bytes, path_of) -> Callable[[Session], Any]:
+        """The insert of ``make_row()`` with ``data`` written atomically to ``path_of(row)``
+        (which may use the new id) and its sha256, in one transaction: a failure leaves
+        neither row nor file."""
+        def insert(s: Session):
+            row = make_row()
             s.add(row)
-            s.flush()
+            s.flush()  # a duplicate fails here, before any file is written
             row.path = path_of(row)
             try:
                 row.sha256 = atomic_write_bytes(self.artifact_path(row.path), data)
@@ -352,7 +680,9 @@ class Store:
             except BaseException:
                 self.artifact_path(row.path).unlink(missing_ok=True)
                 raise
-        return row
+            return row
+
+        return insert
 
     def artifact_ok(self, row: DatasetRow | ModelRow) -> bool:
         """Whether the row's file exists and matches its sha256."""
@@ -362,8 +692,7 @@ class Store:
     def restore_artifact(self, row: DatasetRow | ModelRow, data: bytes) -> None:
         """Rewrite a missing or corrupt artifact file with regenerated bytes (and their sha256)."""
         sha = atomic_write_bytes(self.artifact_path(row.path), data)
-        with self.session() as s:
-            s.execute(sa.update(type(row)).where(type(row).id == row.id).values(sha256=sha))
+        self._write(lambda s: s.execute(sa.update(type(row)).where(type(row).id == row.id).values(sha256=sha)))
         row.sha256 = sha
 
     @staticmethod
@@ -378,8 +707,53 @@ class Store:
         torch.save(state, buf)
         return buf.getvalue()
 
+    # -- datasets -------------------------------------------------------------
+    def find_dataset(self, env_id: str, n: int, seed: int, role: str, policy_seed: int,
+                     train_id: int | None = None) -> DatasetRow | None:
+        """The dataset with these settings (a validation set: the one of training set ``train_id``)."""
+        q = sa.select(DatasetRow).where(
+            DatasetRow.env_id == env_id, DatasetRow.n_trajectories == n, DatasetRow.seed == seed,
+            DatasetRow.role == role, DatasetRow.policy_seed == policy_seed,
+        )
+        if role == "validation":
+            q = q.where(DatasetRow.train_id == train_id)
+        with self.reading() as s:
+            return s.scalars(q.order_by(DatasetRow.id)).first()
+
+    def get_or_add_dataset(
+        self, batch: TrajectoryBatch, *, env_id: str, seed: int, role: str, policy_seed: int,
+        train_id: int | None = None, config: dict[str, Any] | None = None,
+    ) -> tuple[DatasetRow, bool]:
+        """Insert the row, write the Parquet file atomically, record its sha256 -- in one
+        transaction (a failure leaves neither row nor file) -- or, if a dataset with these
+        settings exists (another process made it first), that one; and whether it is new."""
+        def make() -> DatasetRow:
+            return DatasetRow(env_id=env_id, role=role, n_trajectories=batch.n_trajectories,
+                              n_transitions=batch.n_transitions, seed=seed, policy_seed=policy_seed,
+                              train_id=train_id, config=config or {})
+
+        short = env_id.split("/")[-1]
+        insert = self._inserting_with_artifact(
+            make, self.dataset_bytes(batch),
+            lambda r: f"datasets/{r.id:06d}-{short}-n{batch.n_trajectories}-seed{seed}-{role}.parquet")
+        return self._get_or_add(insert, lambda: self.find_dataset(env_id, batch.n_trajectories, seed, role, policy_seed,
+                                                                  train_id))
+
+    def add_dataset(
+        self, batch: TrajectoryBatch, *, env_id: str, seed: int, role: str, policy_seed: int,
+        train_id: int | None = None, config: dict[str, Any] | None = None,
+    ) -> DatasetRow:
+        """A new dataset (as :meth:`get_or_add_dataset`); :class:`DuplicateError` if one
+        with these settings exists."""
+        row, created = self.get_or_add_dataset(batch, env_id=env_id, seed=seed, role=role, policy_seed=policy_seed,
+                                               train_id=train_id, config=config)
+        if not created:
+            raise DuplicateError(f"dataset {row.id} already has env {env_id}, N = {batch.n_trajectories}, seed {seed}, "
+                                 f"role {role}, policy seed {policy_seed}: use it (`gamps ls datasets`)")
+        return row
+
     def get_dataset(self, dataset_id: int) -> DatasetRow:
-        with self.session() as s:
+        with self.reading() as s:
             row = s.get(DatasetRow, dataset_id)
         if row is None:
             raise NotFoundError(f"no dataset with id {dataset_id}: `gamps ls datasets` lists the ids")
@@ -391,14 +765,14 @@ class Store:
             q = q.where(DatasetRow.env_id == env_id)
         if role:
             q = q.where(DatasetRow.role == role)
-        with self.session() as s:
+        with self.reading() as s:
             return list(s.scalars(q))
 
     def validation_for(self, train_id: int, n: int | None = None) -> DatasetRow | None:
         q = sa.select(DatasetRow).where(DatasetRow.train_id == train_id, DatasetRow.role == "validation")
         if n is not None:
             q = q.where(DatasetRow.n_trajectories == n)
-        with self.session() as s:
+        with self.reading() as s:
             return s.scalars(q.order_by(DatasetRow.id)).first()
 
     def load_dataset(self, row: DatasetRow | int) -> TrajectoryBatch:
@@ -414,28 +788,61 @@ class Store:
         return TrajectoryBatch.from_frame(df, source=f"dataset {row.id} file {self.artifact_path(row.path)}")
 
     # -- models ---------------------------------------------------------------
+    def get_or_add_model(
+        self, *, dataset: DatasetRow, kind: str, weighting: str, q: float, state: dict[str, Any],
+        fit_loss: float, fit_iterations: int, config: dict[str, Any] | None = None,
+        fit_settings: dict[str, Any] | None = None,
+    ) -> tuple[ModelRow, bool]:
+        """The model's row and file (as datasets), or the model of this dataset with the
+        same :func:`fit_key` that another process stored first; and whether it is new."""
+        key = fit_key(weighting, q, fit_settings)
+
+        def make() -> ModelRow:
+            return ModelRow(dataset_id=dataset.id, env_id=dataset.env_id, kind=kind, weighting=weighting, q=q,
+                            fit_loss=fit_loss, fit_iterations=fit_iterations, seed=dataset.seed, config=config or {},
+                            fit_key=key)
+
+        def find() -> ModelRow | None:
+            with self.reading() as s:
+                return s.scalars(sa.select(ModelRow).where(ModelRow.dataset_id == dataset.id, ModelRow.fit_key == key)).first()
+
+        insert = self._inserting_with_artifact(make, self.model_bytes(state),
+                                               lambda r: f"models/{r.id:06d}-{weighting}-dataset{dataset.id}.pt")
+        return self._get_or_add(insert, find)
+
     def add_model(
         self, *, dataset: DatasetRow, kind: str, weighting: str, q: float, state: dict[str, Any],
         fit_loss: float, fit_iterations: int, config: dict[str, Any] | None = None,
+        fit_settings: dict[str, Any] | None = None,
     ) -> ModelRow:
-        row = ModelRow(
-            dataset_id=dataset.id, env_id=dataset.env_id, kind=kind, weighting=weighting, q=q,
-            fit_loss=fit_loss, fit_iterations=fit_iterations, seed=dataset.seed, config=config or {},
-        )
-        return self._insert_with_artifact(row, self.model_bytes(state),
-                                          lambda r: f"models/{r.id:06d}-{weighting}-dataset{dataset.id}.pt")
+        """A new model (as :meth:`get_or_add_model`); :class:`DuplicateError` if the dataset has it."""
+        row, created = self.get_or_add_model(dataset=dataset, kind=kind, weighting=weighting, q=q, state=state,
+                                             fit_loss=fit_loss, fit_iterations=fit_iterations, config=config,
+                                             fit_settings=fit_settings)
+        if not created:
+            raise DuplicateError(f"model {row.id} of dataset {dataset.id} already has weighting {weighting}, q {q} and "
+                                 "these fit settings: use it (`gamps ls models`)")
+        return row
 
-    def delete_model(self, model_id: int) -> None:
-        """Remove a model with its evaluations and file."""
-        row = self.get_model(model_id)
-        with self.session() as s:
+    def delete_model(self, model_id: int, *, missing_ok: bool = False) -> None:
+        """Remove a model with its evaluations and file (``missing_ok``: nothing if it is gone)."""
+        try:
+            row = self.get_model(model_id)
+        except NotFoundError:
+            if missing_ok:
+                return
+            raise
+
+        def delete(s: Session) -> None:
             s.execute(sa.delete(EvaluationRow).where(EvaluationRow.model_id == model_id))
             s.execute(sa.delete(ModelRow).where(ModelRow.id == model_id))
+
+        self._write(delete)
         if row.path:
             self.artifact_path(row.path).unlink(missing_ok=True)
 
     def get_model(self, model_id: int) -> ModelRow:
-        with self.session() as s:
+        with self.reading() as s:
             row = s.get(ModelRow, model_id)
         if row is None:
             raise NotFoundError(f"no model with id {model_id}: `gamps ls models` lists the ids")
@@ -454,7 +861,7 @@ class Store:
             q = q.where(ModelRow.weighting == weighting)
         if dataset_ids is not None:
             q = q.where(ModelRow.dataset_id.in_(dataset_ids))
-        with self.session() as s:
+        with self.reading() as s:
             return list(s.scalars(q))
 
     def find_model(self, dataset_id: int, weighting: str, q: float, fit_settings: dict[str, Any] | None = None) -> ModelRow | None:
@@ -464,21 +871,26 @@ class Store:
         query = sa.select(ModelRow).where(ModelRow.dataset_id == dataset_id, ModelRow.weighting == weighting)
         if weighting != "ml":
             query = query.where(ModelRow.q == q)
-        with self.session() as s:
+        with self.reading() as s:
             rows = list(s.scalars(query.order_by(ModelRow.id)))
         return next((row for row in rows if fitted_with(row, fit_settings)), None)
 
     # -- evaluations ----------------------------------------------------------
     def add_evaluation(self, *, model: ModelRow, validation_id: int | None, metrics: dict[str, float], config: dict[str, Any]) -> EvaluationRow:
         """The model's evaluation; it replaces an earlier one of the same model (one per model)."""
-        with self.session() as s:
+        def replace(s: Session) -> EvaluationRow:
             s.execute(sa.delete(EvaluationRow).where(EvaluationRow.model_id == model.id))
             row = EvaluationRow(model_id=model.id, validation_id=validation_id, metrics=metrics, seed=model.seed, config=config)
             s.add(row)
-        return row
+            return row
+
+        try:
+            return self._write(replace)
+        except IntegrityError:  # another process inserted one after our delete (not on SQLite): replace it
+            return self._write(replace)
 
     def evaluation_for(self, model_id: int) -> EvaluationRow | None:
-        with self.session() as s:
+        with self.reading() as s:
             return s.scalars(sa.select(EvaluationRow).where(EvaluationRow.model_id == model_id)).first()
 
     def evaluations_frame(self) -> pd.DataFrame:
@@ -490,7 +902,7 @@ class Store:
             .order_by(EvaluationRow.id)
         )
         rows = []
-        with self.session() as s:
+        with self.reading() as s:
             for ev, mo, ds in s.execute(q):
                 rows.append({
                     "evaluation_id": ev.id, "model_id": mo.id, "dataset_id": ds.id, "env_id": ds.env_id,
@@ -502,46 +914,125 @@ class Store:
 
     # -- runs -------------------------------------------------------------------
     def find_runs(self, config_hash: str, seed: int) -> list[RunRow]:
-        with self.session() as s:
+        with self.reading() as s:
             return list(s.scalars(sa.select(RunRow).where(RunRow.config_hash == config_hash, RunRow.seed == seed)
                                   .order_by(RunRow.id)))
 
     def get_run(self, run_id: int) -> RunRow:
-        with self.session() as s:
+        with self.reading() as s:
             row = s.get(RunRow, run_id)
         if row is None:
             raise NotFoundError(f"no run with id {run_id}: `gamps ls runs` lists the ids")
         return row
 
+    def get_or_add_run(self, *, algo: str, env_id: str, dataset_id: int, seed: int, config: dict[str, Any],
+                       config_hash: str, experiment: str | None) -> tuple[RunRow, bool]:
+        """A new run, ``running`` and leased to this process; or the run of this (config,
+        seed) that another process added first; and whether it is new."""
+        host, pid = this_process()
+
+        def insert(s: Session) -> RunRow:
+            row = RunRow(algo=algo, env_id=env_id, dataset_id=dataset_id, seed=seed, config=config, config_hash=config_hash,
+                         experiment=experiment, status="running", lease_host=host, lease_pid=pid, heartbeat_at=utcnow())
+            s.add(row)
+            return row
+
+        return self._get_or_add(insert, lambda: next(iter(self.find_runs(config_hash, seed)), None))
+
     def add_run(self, *, algo: str, env_id: str, dataset_id: int, seed: int, config: dict[str, Any],
                 config_hash: str, experiment: str | None) -> RunRow:
-        with self.session() as s:
-            row = RunRow(algo=algo, env_id=env_id, dataset_id=dataset_id, seed=seed, config=config,
-                         config_hash=config_hash, experiment=experiment, status="running")
-            s.add(row)
+        """A new run (as :meth:`get_or_add_run`); :class:`DuplicateError` if this (config, seed) has one."""
+        row, created = self.get_or_add_run(algo=algo, env_id=env_id, dataset_id=dataset_id, seed=seed, config=config,
+                                           config_hash=config_hash, experiment=experiment)
+        if not created:
+            raise DuplicateError(f"run {row.id} is already the run of config {config_hash[:12]} with seed {seed} "
+                                 "(one run per config and seed): resume it, or delete it first")
         return row
 
     def delete_run(self, run_id: int) -> None:
-        with self.session() as s:
+        def delete(s: Session) -> None:
             s.execute(sa.delete(IterationRow).where(IterationRow.run_id == run_id))
             s.execute(sa.delete(RunRow).where(RunRow.id == run_id))
+
+        self._write(delete)
+
+    # -- leases -------------------------------------------------------------------
+    def lease_holder(self, run: RunRow) -> Lease | None:
+        """The live process, other than this one, that holds the running run; None when
+        none does: the run is not running, has no lease (schema <= 3, or its owner
+        ended it), its heartbeat is older than :data:`LEASE_SECONDS`, or its owner ran on
+        this host and is gone."""
+        if run.status != "running" or run.lease_pid is None or (run.lease_host, run.lease_pid) == this_process():
+            return None
+        age = (utcnow() - run.heartbeat_at).total_seconds() if run.heartbeat_at else float("inf")
+        if age > LEASE_SECONDS or (run.lease_host == platform.node() and not pid_alive(run.lease_pid)):
+            return None
+        return Lease(host=run.lease_host or "", pid=run.lease_pid, age=max(age, 0.0))
+
+    def take_over_run(self, run: RunRow) -> bool:
+        """Lease ``run`` (as read) to this process: false if it changed since it was read
+        (another process took it over first)."""
+        host, pid = this_process()
+        t = RunRow
+        cas = sa.update(t).where(
+            t.id == run.id, t.status == run.status, t.lease_host.is_not_distinct_from(run.lease_host),
+            t.lease_pid.is_not_distinct_from(run.lease_pid), t.heartbeat_at.is_not_distinct_from(run.heartbeat_at),
+        ).values(status="running", lease_host=host, lease_pid=pid, heartbeat_at=utcnow())
+        return self._write(lambda s: s.execute(cas).rowcount) == 1
+
+    def _held_here(self, run_id: int):
+        host, pid = this_process()
+        return sa.and_(RunRow.id == run_id, RunRow.lease_host == host, RunRow.lease_pid == pid)
+
+    def heartbeat(self, run_ids: list[int]) -> None:
+        """Renew this process's leases of these runs."""
+        host, pid = this_process()
+        stmt = (sa.update(RunRow).where(RunRow.id.in_(run_ids), RunRow.lease_host == host, RunRow.lease_pid == pid)
+                .values(heartbeat_at=utcnow()))
+        self._write(lambda s: s.execute(stmt))
+
+    def _lease_lost(self, run_id: int) -> LeaseLostError:
+        host, pid = this_process()
+        run = self.get_run(run_id)
+        now = f"{run.lease_host} pid {run.lease_pid} holds it" if run.lease_pid is not None else f"it is {run.status}"
+        return LeaseLostError(f"run {run_id} is no longer leased to this process ({host} pid {pid}): {now}; "
+                              "this process stops writing it")
 
     def record_iteration(self, run_id: int, *, k: int, ret: float, grad_norm: float | None, ess: float | None,
                          fit_loss: float | None, times: dict[str, float], iterations_done: int, checkpoint: bytes,
                          metrics: dict[str, Any] | None = None) -> None:
-        """The iteration's row and the run's checkpoint, in one transaction."""
-        with self.session() as s:
+        """The iteration's row and the run's checkpoint, in one transaction, by the run's
+        lease holder (:class:`LeaseLostError` otherwise: nothing is written)."""
+        def write(s: Session) -> None:
             s.merge(IterationRow(run_id=run_id, k=k, ret=ret, grad_norm=grad_norm, ess=ess, fit_loss=fit_loss, times=times,
                                  metrics=metrics or {}))
-            s.execute(sa.update(RunRow).where(RunRow.id == run_id)
-                      .values(iterations_done=iterations_done, checkpoint=checkpoint, status="running"))
+            done = s.execute(sa.update(RunRow).where(self._held_here(run_id)).values(
+                iterations_done=iterations_done, checkpoint=checkpoint, status="running", heartbeat_at=utcnow()))
+            if done.rowcount != 1:
+                raise _NotHeld  # rolls the iteration back
+
+        try:
+            self._write(write)
+        except _NotHeld:
+            raise self._lease_lost(run_id) from None
+
+    def end_run(self, run_id: int, status: str, reason: str | None = None) -> bool:
+        """Set the final status of a run this process holds and release its lease;
+        false (and nothing written) if this process does not hold it."""
+        values: dict[str, Any] = {"status": status, "reason": reason, "lease_host": None, "lease_pid": None}
+        if status in ("finished", "failed"):
+            values["finished_at"] = utcnow()
+        stmt = sa.update(RunRow).where(self._held_here(run_id)).values(**values)
+        return self._write(lambda s: s.execute(stmt).rowcount) == 1
 
     def set_run_status(self, run_id: int, status: str, reason: str | None = None) -> None:
+        """Set a run's status whoever holds it (a status other than running releases the lease)."""
         values: dict[str, Any] = {"status": status, "reason": reason}
         if status in ("finished", "failed"):
             values["finished_at"] = utcnow()
-        with self.session() as s:
-            s.execute(sa.update(RunRow).where(RunRow.id == run_id).values(**values))
+        if status != "running":
+            values |= {"lease_host": None, "lease_pid": None}
+        self._write(lambda s: s.execute(sa.update(RunRow).where(RunRow.id == run_id).values(**values)))
 
     def runs(self, experiment: str | None = None, status: str | None = None) -> list[RunRow]:
         q = sa.select(RunRow).order_by(RunRow.id)
@@ -549,7 +1040,7 @@ class Store:
             q = q.where(RunRow.experiment == experiment)
         if status:
             q = q.where(RunRow.status == status)
-        with self.session() as s:
+        with self.reading() as s:
             return list(s.scalars(q))
 
     def iterations_frame(self, run_ids: list[int] | None = None) -> pd.DataFrame:
@@ -558,7 +1049,7 @@ class Store:
         if run_ids is not None:
             q = q.where(IterationRow.run_id.in_(run_ids))
         rows = []
-        with self.session() as s:
+        with self.reading() as s:
             for it, run in s.execute(q):
                 rows.append({"run_id": run.id, "algo": run.algo, "env_id": run.env_id, "experiment": run.experiment,
                              "n_trajectories": run.config.get("n_trajectories"), "seed": run.seed, "status": run.status,
@@ -567,15 +1058,24 @@ class Store:
         return pd.DataFrame(rows)
 
 
-def _sqlite_pragmas(dbapi_conn, _record) -> None:
+def _sqlite_connect(dbapi_conn, _record, *, busy_ms: int) -> None:
+    # gamps emits BEGIN itself (_sqlite_begin): the driver's legacy mode would autocommit
+    # DDL and SELECTs, so that neither schema creation nor read-then-write were atomic.
+    dbapi_conn.isolation_level = None
     cur = dbapi_conn.cursor()
     cur.execute("PRAGMA foreign_keys=ON")
-    cur.execute("PRAGMA busy_timeout=30000")
-    # WAL: readers never block the writer and a commit needs no fsync of the main file;
-    # a crash of the process never loses a committed transaction.
-    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute(f"PRAGMA busy_timeout={busy_ms}")
+    # With WAL (set once the file is known to be a gamps store, Store._use_wal) a commit
+    # needs no fsync of the main file; a crash of the process never loses a committed
+    # transaction. None of these pragmas writes to the file.
     cur.execute("PRAGMA synchronous=NORMAL")
     cur.close()
+
+
+def _sqlite_begin(conn: sa.Connection) -> None:
+    # A write transaction takes the write lock when it begins, waiting (busy_timeout) for
+    # it: upgrading a read transaction to a write one fails at once under contention.
+    conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("gamps_write") else "BEGIN")
 
 
 def to_json(obj: Any) -> str:
