@@ -34,6 +34,7 @@ import json
 import os
 import platform
 import random
+import sqlite3
 import subprocess
 import tempfile
 import time
@@ -435,7 +436,7 @@ def pid_alive(pid: int) -> bool:
 _jitter = random.Random()  # backoff jitter (not the global random stream)
 
 
-def _is_lock_error(e: OperationalError) -> bool:
+def _is_lock_error(e: Exception) -> bool:
     """SQLite's busy/locked errors; PostgreSQL's serialization failure, deadlock and lock timeout."""
     msg = str(getattr(e, "orig", e)).lower()
     return ("database is locked" in msg or "database table is locked" in msg or "database is busy" in msg
@@ -620,7 +621,7 @@ class Store:
         for attempt in range(LOCK_RETRIES + 1):
             try:
                 return fn()
-            except OperationalError as e:
+            except (OperationalError, sqlite3.OperationalError) as e:  # the driver's own, through raw_connection()
                 if not _is_lock_error(e):
                     raise
                 if attempt == LOCK_RETRIES:

@@ -1,0 +1,232 @@
+"""Many processes writing one store at once (gamps_cli.store, pipeline, runner).
+
+Real processes (forked from the test, so that each starts in milliseconds; each opens
+its own Store) are released at one instant by a barrier: collects, fits, evaluations and
+trains of the same and of different configs. Every expected row must be there exactly
+once, and the reports equal those of the same stages run one after the other. The
+database's lock is also held by hand to check the retries with backoff."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+import gamps_cli.store as store_mod
+from gamps_cli import pipeline
+from gamps_cli.domains import get_domain
+from gamps_cli.report import sources, summary, tables
+from gamps_cli.runner import RunSpec, execute, plan
+from gamps_cli.store import Store, StoreBusyError
+from gamps_cli.train import make_config
+from processes import gamps, run_at_once
+
+GRID = get_domain("gridworld")
+SEEDS = [0, 1, 2]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def open_store(home: Path, **kw) -> Store:
+    return Store(f"sqlite:///{home / 'gamps.db'}", home, **kw)
+
+
+# The stages, as `gamps collect / fit-model / evaluate-gradient / train` call them.
+def collect(home: Path, n: int, seeds: list[int]) -> None:
+    pipeline.collect(open_store(home), GRID, n=n, seeds=seeds, n_validation=n)
+
+
+def fit(home: Path, weighting: str) -> None:
+    store = open_store(home)
+    pipeline.fit_models(store, store.datasets(env_id=GRID.env_id), weighting=weighting, q=2.0)
+
+
+def evaluate(home: Path) -> None:
+    store = open_store(home)
+    pipeline.evaluate_models(store, store.models())
+
+
+def train(home: Path, algo: str, n: int = 20, seeds: list[int] = SEEDS) -> None:
+    store = open_store(home)
+    jobs, _ = plan(store, [RunSpec(make_config(algo, "gridworld", n, 2), s) for s in seeds])
+    execute(store, jobs)
+
+
+PHASES = [  # (stage, args): each phase's writers start at once
+    [(collect, (20, SEEDS)), (collect, (20, SEEDS)), (collect, (30, [0, 1])),
+     (train, ("gamps",)), (train, ("gamps",)), (train, ("gpomdp",))],
+    [(fit, ("ml",)), (fit, ("ml",)), (fit, ("gamps",)), (train, ("gamps",)), (collect, (20, SEEDS))],
+    [(evaluate, ()), (evaluate, ()), (evaluate, ()), (fit, ("ml",))],
+]
+WRITERS = sum(len(p) for p in PHASES)
+
+
+def identities(store: Store) -> dict[str, list[tuple]]:
+    """Every row by its identity (ids left out: they depend on who came first)."""
+    ds = {d.id: d for d in store.datasets(role=None)}
+
+    def dkey(i):
+        d = ds[i]
+        return (d.env_id, d.n_trajectories, d.seed, d.role, d.policy_seed, None if d.train_id is None else dkey(d.train_id))
+
+    models = {m.id: m for m in store.models()}
+    mkey = {i: (dkey(m.dataset_id), m.weighting, m.fit_key) for i, m in models.items()}
+    evals = store.evaluations_frame()
+    runs = store.runs()
+    its = store.iterations_frame()
+    return {
+        "datasets": sorted((dkey(i), d.sha256, d.n_transitions) for i, d in ds.items()),
+        "models": sorted((mkey[i], m.fit_loss, m.fit_iterations) for i, m in models.items()),
+        "evaluations": sorted((mkey[r["model_id"]], tuple(sorted((k, v) for k, v in r.items() if k.startswith(("acc", "q_", "cos")))))
+                              for r in evals.to_dict("records")),
+        "runs": sorted((r.config_hash, r.seed, r.status, r.iterations_done, dkey(r.dataset_id)) for r in runs),
+        "iterations": sorted((r.config_hash, r.seed, row["k"], row["return"], *(None if pd.isna(row[c]) else row[c]
+                                                                                  for c in ("grad_norm", "ess", "fit_loss")))
+                             for r in runs for row in its[its["run_id"] == r.id].to_dict("records")),
+    }
+
+
+def duplicate_groups(home: Path) -> list[tuple]:
+    """Identity groups with more than one row, straight from the database."""
+    con = sqlite3.connect(home / "gamps.db")
+    queries = [
+        "SELECT 'dataset', count(*) FROM datasets GROUP BY env_id, n_trajectories, seed, role, policy_seed, "
+        "coalesce(train_id, 0) HAVING count(*) > 1",
+        "SELECT 'model', count(*) FROM models GROUP BY dataset_id, weighting, CASE weighting WHEN 'ml' THEN NULL ELSE q END, "
+        "json_extract(config, '$.model_fit'), json_extract(config, '$.model_steps') HAVING count(*) > 1",
+        "SELECT 'evaluation', count(*) FROM evaluations GROUP BY model_id HAVING count(*) > 1",
+        "SELECT 'run', count(*) FROM runs GROUP BY config_hash, seed HAVING count(*) > 1",
+        "SELECT 'iteration', count(*) FROM iterations GROUP BY run_id, k HAVING count(*) > 1",
+    ]
+    try:
+        return [row for q in queries for row in con.execute(q).fetchall()]
+    finally:
+        con.close()
+
+
+def reports(store: Store) -> tuple[pd.DataFrame, pd.DataFrame]:
+    t1 = tables.table1_frame(store.evaluations_frame())
+    t1 = t1.sort_values(["method", "n_trajectories", "metric"]).reset_index(drop=True)
+    runs = sources.runs_frame(store)
+    by = summary.group_columns(runs)
+    s = summary.summary_frame(runs, by, n_boot=200).sort_values(by).reset_index(drop=True)
+    return t1, s
+
+
+@pytest.fixture(scope="module")
+def concurrent_and_sequential(tmp_path_factory):
+    together = tmp_path_factory.mktemp("together")
+    for phase in PHASES:
+        run_at_once([lambda f=f, a=a: f(together, *a) for f, a in phase])
+    one_by_one = tmp_path_factory.mktemp("one_by_one")
+    for phase in PHASES:
+        for f, a in phase:
+            f(one_by_one, *a)
+    return together, one_by_one
+
+
+def test_concurrent_writers_leave_every_row_exactly_once(concurrent_and_sequential):
+    together, _ = concurrent_and_sequential
+    assert WRITERS >= 4 and max(len(p) for p in PHASES) >= 4
+    assert duplicate_groups(together) == []
+    store = open_store(together)
+    got = identities(store)
+    # 3 + 2 training sets with a validation set each; ml and gamps models of the 5 training
+    # sets, each evaluated once; 3 gamps and 3 gpomdp runs of 3 iterations (k = 0, 1, 2)
+    assert len(got["datasets"]) == 10 and sum(1 for d in got["datasets"] if d[0][3] == "train") == 5
+    assert len(got["models"]) == 10 and len(got["evaluations"]) == 10
+    assert [(r[2], r[3]) for r in got["runs"]] == [("finished", 2)] * 6
+    assert len(got["iterations"]) == 6 * 3
+    assert {r.status for r in store.runs()} == {"finished"} and all(r.lease_pid is None for r in store.runs())
+
+
+def test_concurrent_writers_store_what_one_writer_stores(concurrent_and_sequential):
+    together, one_by_one = concurrent_and_sequential
+    a, b = identities(open_store(together)), identities(open_store(one_by_one))
+    for kind in a:
+        assert a[kind] == b[kind], kind
+    assert duplicate_groups(one_by_one) == []
+
+
+def test_reports_are_unchanged_by_concurrency(concurrent_and_sequential):
+    together, one_by_one = concurrent_and_sequential
+    (t1a, sa_), (t1b, sb) = reports(open_store(together)), reports(open_store(one_by_one))
+    pd.testing.assert_frame_equal(t1a, t1b)
+    pd.testing.assert_frame_equal(sa_, sb)
+    assert set(t1a.loc[t1a["n_trajectories"] == 20, "runs"]) == {3}  # 3 seeds: 3 runs (not 6)
+
+
+# =========================================================================== locked database
+def hold_write_lock(db: Path, seconds: float) -> threading.Thread:
+    """Another connection holding the write lock for ``seconds`` (in a thread)."""
+    ready = threading.Event()
+
+    def hold():
+        con = sqlite3.connect(db, isolation_level=None)
+        con.execute("BEGIN IMMEDIATE")
+        ready.set()
+        time.sleep(seconds)
+        con.execute("ROLLBACK")
+        con.close()
+
+    t = threading.Thread(target=hold)
+    t.start()
+    ready.wait()
+    return t
+
+
+def test_a_locked_database_is_retried_with_backoff(tmp_path):
+    store = open_store(tmp_path, busy_timeout=0.02)
+    holder = hold_write_lock(tmp_path / "gamps.db", 0.6)
+    t0 = time.monotonic()
+    run, created = store.get_or_add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={},
+                                        config_hash="h", experiment=None)
+    waited = time.monotonic() - t0
+    holder.join()
+    assert created and store.get_run(run.id).status == "running"
+    assert store.lock_retries >= 2 and waited >= 0.5
+
+
+def test_a_database_locked_through_every_retry_is_a_clean_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(store_mod, "LOCK_RETRIES", 2)
+    store = open_store(tmp_path, busy_timeout=0.02)
+    holder = hold_write_lock(tmp_path / "gamps.db", 1.5)
+    try:
+        with pytest.raises(StoreBusyError) as ei:
+            store.get_or_add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={},
+                                 config_hash="h", experiment=None)
+    finally:
+        holder.join()
+    msg = str(ei.value)
+    assert "locked" in msg and "2 retries" in msg and "\n" not in msg
+    assert store.runs() == []
+
+
+# =========================================================================== the command line
+@pytest.mark.slow
+def test_identical_commands_at_once_leave_one_row_each(tmp_path):
+    """Two `gamps collect` and two `gamps train` of one config, four real `gamps`
+    processes at once: 3 training + 3 validation datasets and 3 runs (schema 3: 12
+    datasets, and then duplicate runs)."""
+    open_store(tmp_path).engine.dispose()
+    procs = [gamps(tmp_path, "collect", "gridworld", "--n", 20, "--seeds", 3) for _ in range(2)]
+    procs += [gamps(tmp_path, "train", "-a", "gamps", "--env", "gridworld", "-n", 20, "-k", 2, "--seeds", 3)
+              for _ in range(2)]
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    store = open_store(tmp_path)
+    assert len(store.datasets()) == 3 and len(store.datasets(role="validation")) == 3
+    assert sorted((r.seed, r.status) for r in store.runs()) == [(0, "finished"), (1, "finished"), (2, "finished")]
+    assert duplicate_groups(tmp_path) == []
