@@ -95,7 +95,9 @@ def _bound_logvar(raw: torch.Tensor) -> torch.Tensor:
 class SwimmerMLPModel(TransitionModel):
     """Gaussian MLP of the state difference (SPEC §4): ``next_obs - obs ~ N(mu, diag(var))``
     with ``(mu, log var) = MLP(cat(obs[2:], clip(a)))``, 2 hidden layers of ``hidden`` ReLU
-    units (SPEC does not name the activation; ReLU is the cheapest here), inputs and targets normalised with the weighted statistics of the training data.
+    units (SPEC does not name the activation; ReLU is the cheapest here: the MLP's
+    evaluation costs 25 % more with SiLU, 3x with tanh), inputs and targets normalised with the weighted
+    statistics of the training data.
 
     ``fit``: weighted Gaussian NLL of the normalised difference (weights normalised to sum
     to one; the loss of a minibatch is ``mean_b (n w_b) nll_b``, an unbiased estimate of
@@ -103,13 +105,16 @@ class SwimmerMLPModel(TransitionModel):
     generator seeded by (``seed``, number of fits so far), Adam with ``lr``, up to
     ``max_epochs`` epochs, stopping after ``patience`` epochs without an improvement of
     more than ``min_delta`` of the epoch's training loss (the sum over its minibatches of
-    their weighted NLL). Each fit warm-starts from the previous weights (re-expressed
-    exactly under the new normalisation) with fresh Adam moments, so a fit depends only on
-    the state_dict and the data.
+    their weighted NLL; ``history``). Each fit warm-starts from the previous weights,
+    re-expressed under the new normalisation (the mean exactly, the log-variance up to the
+    curvature of its soft bounds), with fresh Adam moments, so a fit depends only on the
+    state_dict and the data. ``FitResult``: the weighted NLL in original units after the
+    fit (``weighted_nll``), the epochs run, whether early stopping ended the fit.
 
-    Parameters: one flat float32 vector holding ``[W | b]`` of each layer, ``[out, in + 1]``
-    row-major (the hand-written backward pass gets weight and bias gradients from one
-    matrix product against the activations with a column of ones).
+    Parameters: one flat float32 vector of three blocks, ``[W1^T; b1]`` ``[11, h]``, then
+    ``[W | b]`` ``[out, in + 1]`` of the other two layers (the hand-written backward pass
+    gets weight and bias gradients from one matrix product against the activations with a
+    column of ones, each in the orientation MKL computes fastest at these shapes).
     """
 
     kind = "swimmer-mlp-gaussian"
@@ -124,7 +129,7 @@ class SwimmerMLPModel(TransitionModel):
         self.lr, self.max_epochs, self.patience, self.batch_size = float(lr), int(max_epochs), int(patience), int(batch_size)
         self.hidden, self.seed, self.min_delta = int(hidden), int(seed), float(min_delta)
         h = self.hidden
-        self._shapes = [(h, IN_DIM + 1), (h, h + 1), (2 * OBS_DIM, h + 1)]
+        self._shapes = [(IN_DIM + 1, h), (h, h + 1), (2 * OBS_DIM, h + 1)]
         self.params = self._init_params()
         self.in_mu = torch.zeros(IN_DIM, dtype=DTYPE)
         self.in_sd = torch.ones(IN_DIM, dtype=DTYPE)
@@ -142,8 +147,8 @@ class SwimmerMLPModel(TransitionModel):
         return sum(math.prod(s) for s in self._shapes)
 
     def _views(self, flat: torch.Tensor) -> list[torch.Tensor]:
-        """``[Wb1, Wb2, Wb3]`` (``[out, in + 1]``, bias last) as views of a flat vector
-        (parameters or gradients)."""
+        """The three blocks (class docstring) as views of a flat vector (parameters or
+        gradients)."""
         out, o = [], 0
         for s in self._shapes:
             k = math.prod(s)
@@ -151,30 +156,35 @@ class SwimmerMLPModel(TransitionModel):
             o += k
         return out
 
+    def _layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """``[(W, b)]`` per layer, ``W`` ``[out, in]`` as torch.nn.Linear's (views)."""
+        V1, V2, V3 = self._views(flat)
+        return [(V1[:-1].t(), V1[-1]), (V2[:, :-1], V2[:, -1]), (V3[:, :-1], V3[:, -1])]
+
     def _init_params(self) -> torch.Tensor:
         """torch.nn.Linear's default: weights and biases ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))``."""
         gen = torch.Generator().manual_seed(_derived_seed(self.seed, "init"))
         flat = torch.empty(self.n_params, dtype=_F32)
-        for v in self._views(flat):
-            bound = 1.0 / math.sqrt(v.shape[1] - 1)
-            v.uniform_(-bound, bound, generator=gen)
+        for W, b in self._layers(flat):
+            bound = 1.0 / math.sqrt(W.shape[1])
+            W.uniform_(-bound, bound, generator=gen)
+            b.uniform_(-bound, bound, generator=gen)
         return flat
 
     # -- normalisation ------------------------------------------------------------
     def _set_stats(self, in_mu, in_sd, out_mu, out_sd) -> None:
         """New normalisation statistics; a fitted network is re-expressed so that its
-        function is unchanged (up to rounding; exactly so away from the log-variance bounds)."""
+        function is kept: the mean exactly (up to rounding), the log-variance by shifting
+        its raw output by ``2 log(sd / sd')``, exact only far from the soft bounds."""
         if self.fitted:
-            V = self._views(self.params)
-            Wb1, Wb3 = V[0].to(DTYPE), V[2].to(DTYPE)
-            W1 = Wb1[:, :-1]
-            nWb1 = torch.cat([W1 * (in_sd / self.in_sd), (Wb1[:, -1] + W1 @ ((in_mu - self.in_mu) / self.in_sd))[:, None]], 1)
+            (W1v, b1v), _, (W3v, b3v) = self._layers(self.params)
+            W1, b1, W3, b3 = (t.to(DTYPE) for t in (W1v, b1v, W3v, b3v))
             r = self.out_sd / out_sd
-            mean_rows = torch.cat([Wb3[:OBS_DIM, :-1] * r[:, None],
-                                   ((Wb3[:OBS_DIM, -1] * self.out_sd + self.out_mu - out_mu) / out_sd)[:, None]], 1)
-            var_rows = torch.cat([Wb3[OBS_DIM:, :-1], (Wb3[OBS_DIM:, -1] + 2 * torch.log(r))[:, None]], 1)
-            V[0].copy_(nWb1)
-            V[2].copy_(torch.cat([mean_rows, var_rows]))
+            nb1 = b1 + W1 @ ((in_mu - self.in_mu) / self.in_sd)
+            W1v.copy_(W1 * (in_sd / self.in_sd))
+            b1v.copy_(nb1)
+            W3v[:OBS_DIM].copy_(W3[:OBS_DIM] * r[:, None])
+            b3v.copy_(torch.cat([(b3[:OBS_DIM] * self.out_sd + self.out_mu - out_mu) / out_sd, b3[OBS_DIM:] + 2 * torch.log(r)]))
         self.in_mu, self.in_sd, self.out_mu, self.out_sd = (t.to(DTYPE).clone() for t in (in_mu, in_sd, out_mu, out_sd))
         self._folded = None
 
@@ -191,8 +201,8 @@ class SwimmerMLPModel(TransitionModel):
         x = model_inputs(obs, act)
         lead = x.shape[:-1]
         z = ((x - self.in_mu) / self.in_sd).reshape(-1, IN_DIM)
-        for i, Wb in enumerate(v.to(DTYPE) for v in self._views(self.params)):
-            z = torch.addmm(Wb[:, -1], z, Wb[:, :-1].t())
+        for i, (W, b) in enumerate(self._layers(self.params)):
+            z = torch.addmm(b.to(DTYPE), z, W.to(DTYPE).t())
             if i < 2:
                 z = torch.relu(z)
         mean = z[:, :OBS_DIM] * self.out_sd + self.out_mu
@@ -223,15 +233,15 @@ class SwimmerMLPModel(TransitionModel):
         of the standard deviation ``sqrt(K2 + A * sigmoid(raw - LOGVAR_MAX))`` (see
         :meth:`sample_next`)."""
         if self._folded is None:
-            Wb1, Wb2, Wb3 = (v.to(DTYPE) for v in self._views(self.params))
-            W1 = Wb1[:, :-1] / self.in_sd
-            b1 = Wb1[:, -1] - W1 @ self.in_mu
+            (W1, b1), (W2, b2), (W3, b3) = ((W.to(DTYPE), b.to(DTYPE)) for W, b in self._layers(self.params))
+            W1 = W1 / self.in_sd
+            b1 = b1 - W1 @ self.in_mu
             W1o = torch.cat([torch.zeros(self.hidden, 2, dtype=DTYPE), W1[:, : OBS_DIM - 2]], 1)
-            W3 = torch.cat([Wb3[:OBS_DIM, :-1] * self.out_sd[:, None], Wb3[OBS_DIM:, :-1]])
-            b3 = torch.cat([Wb3[:OBS_DIM, -1] * self.out_sd + self.out_mu, Wb3[OBS_DIM:, -1] - LOGVAR_MAX])
+            W3 = torch.cat([W3[:OBS_DIM] * self.out_sd[:, None], W3[OBS_DIM:]])
+            b3 = torch.cat([b3[:OBS_DIM] * self.out_sd + self.out_mu, b3[OBS_DIM:] - LOGVAR_MAX])
             K2 = self.out_sd**2 * math.exp(LOGVAR_MIN)
             self._folded = tuple(t.to(_F32).contiguous() for t in (
-                W1o.t(), W1[:, OBS_DIM - 2:].t(), b1, Wb2[:, :-1].t(), Wb2[:, -1], W3, b3[:, None],
+                W1o.t(), W1[:, OBS_DIM - 2:].t(), b1, W2.t(), b2, W3, b3[:, None],
                 (K2 * math.exp(LOGVAR_MAX - LOGVAR_MIN))[:, None], K2[:, None]))
         return self._folded
 
@@ -260,15 +270,15 @@ class SwimmerMLPModel(TransitionModel):
         return (o + delta.t()).reshape(*lead, OBS_DIM)
 
     # -- fit --------------------------------------------------------------------------
-    def _train_step(self, ctx: "_FitContext", x1, y, c, g_mean, g_half) -> torch.Tensor:
+    def _train_step(self, ctx: "_FitContext", x1, y, g_mean, g_half, nll_out) -> None:
         """One Adam step on ``mean_b c_b nll_b`` of a minibatch (normalised units, float32,
         hand-written backward pass). ``x1``: inputs with a column of ones ``[b, 11]``;
-        ``g_mean = -c / b`` and ``g_half = c / (2 b)`` ``[b, 1]``. Returns
-        ``sum_b c_b (2 nll_b - const)`` (a 0-dim float64 tensor, ``c`` float64: the epoch
-        loss of unchanged parameters does not depend on the shuffling beyond 1e-12)."""
+        ``g_mean = -c / b`` and ``g_half = c / (2 b)`` ``[b, 1]``. Writes
+        ``2 nll_b - const`` of each row into ``nll_out`` ``[b]`` (float32, each row's value
+        independent of its minibatch)."""
         full = x1.shape[0] == ctx.bs
         h1, h1v, h2, h2v = ctx.bufs if full else ctx.bufs_last
-        z1 = torch.mm(x1, ctx.W1t)
+        z1 = torch.mm(x1, ctx.W1T)
         torch.clamp_min(z1, _ZERO, out=h1v)
         z2 = torch.mm(h1, ctx.W2t)
         torch.clamp_min(z2, _ZERO, out=h2v)
@@ -280,7 +290,7 @@ class SwimmerMLPModel(TransitionModel):
         e = y - out[:, :OBS_DIM]
         ei = e * inv
         q = e * ei
-        loss = torch.dot(c, (q + s2).sum(1).to(DTYPE))
+        torch.sum(q + s2, 1, out=nll_out)
         g_lv = torch.addcmul(g_half, g_half, q, value=-1.0)
         g_raw = _softplus_bw(_softplus_bw(g_lv, b), a)
         g_out = torch.cat([ei * g_mean, g_raw], dim=1)
@@ -288,9 +298,8 @@ class SwimmerMLPModel(TransitionModel):
         g_z2 = _relu_bw(torch.mm(g_out, ctx.W3), z2)
         torch.mm(g_z2.t(), h1, out=ctx.gWb2)
         g_z1 = _relu_bw(torch.mm(g_z2, ctx.W2), z1)
-        ctx.gWb1.copy_(torch.mm(x1.t(), g_z1).t())  # 2x faster than g_z1.t() @ x1 at these shapes
+        torch.mm(x1.t(), g_z1, out=ctx.gWb1)
         ctx.adam.step(self.params)
-        return loss
 
     def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
         m = batch.mask_NT
@@ -314,19 +323,23 @@ class SwimmerMLPModel(TransitionModel):
         size[(n // bs) * bs:] = float(n - (n // bs) * bs)
         gen = torch.Generator().manual_seed(_derived_seed(self.seed, "fit", self.fits))
         ctx = _FitContext(self, min(bs, n), n % bs)
+        nll = torch.empty(n, dtype=_F32)
         stopper, self.history = EarlyStopping(self.patience, self.min_delta), []
         const = 0.5 * OBS_DIM * (LOGVAR_MIN + _LOG_2PI)
         stop = False
         for epoch in range(self.max_epochs):
             perm = torch.randperm(n, generator=gen)
+            inv = torch.empty_like(perm)
+            inv[perm] = torch.arange(n)
             xp, yp, cp = x1[perm], yn[perm], cn[perm]
             g_mean = (-cp / size).to(_F32)[:, None]
             g_half = (0.5 * cp / size).to(_F32)[:, None]
-            acc = torch.zeros((), dtype=DTYPE)
             for s in range(0, n, bs):
                 e = s + bs
-                acc += self._train_step(ctx, xp[s:e], yp[s:e], cp[s:e], g_mean[s:e], g_half[s:e])
-            loss = 0.5 * float(acc) / n + const
+                self._train_step(ctx, xp[s:e], yp[s:e], g_mean[s:e], g_half[s:e], nll[s:e])
+            # the epoch's loss in float64, in a fixed order: unchanged parameters give the
+            # same loss whatever the shuffling (to 1e-15)
+            loss = 0.5 * float(torch.dot(cn, nll[inv].to(DTYPE))) / n + const
             if not math.isfinite(loss):
                 raise InvalidValueError(f"swimmer model fit: the training loss became {loss} at epoch {epoch} "
                                         f"(fit {self.fits}): lower the model lr (now {self.lr})")
@@ -366,19 +379,24 @@ class SwimmerMLPModel(TransitionModel):
 
 # 0-dim constants: an op with a Python float costs ~6 us on a [256, 10] tensor, with a tensor ~3 us.
 _ZERO = torch.zeros((), dtype=_F32)
+_ONE = torch.ones((), dtype=_F32)
 _LV_MAX = torch.tensor(LOGVAR_MAX, dtype=_F32)
 _LV_SPAN = torch.tensor(LOGVAR_MAX - LOGVAR_MIN, dtype=_F32)
 _NEG_LV_MIN = torch.tensor(-LOGVAR_MIN, dtype=_F32)
 
 
+_SOFTPLUS_BW = torch.ops.aten.softplus_backward.default
+_THRESHOLD_BW = torch.ops.aten.threshold_backward.default
+
+
 def _softplus_bw(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``grad * sigmoid(x)``: the backward pass of softplus (one kernel)."""
-    return torch.ops.aten.softplus_backward(grad, x, 1.0, 20.0)
+    return _SOFTPLUS_BW(grad, x, 1.0, 20.0)
 
 
 def _relu_bw(grad: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     """``grad * (z > 0)``."""
-    return torch.ops.aten.threshold_backward(grad, z, 0.0)
+    return _THRESHOLD_BW(grad, z, 0.0)
 
 
 class _FitContext:
@@ -390,9 +408,9 @@ class _FitContext:
     def __init__(self, model: SwimmerMLPModel, bs: int, last: int, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8) -> None:
         k, n = model.hidden, model.n_params
-        Wb1, Wb2, Wb3 = model._views(model.params)
+        Wb1T, Wb2, Wb3 = model._views(model.params)
         self.bs = bs
-        self.W1t, self.W2t, self.W3t = Wb1.t(), Wb2.t(), Wb3.t()
+        self.W1T, self.W2t, self.W3t = Wb1T, Wb2.t(), Wb3.t()
         self.W2, self.W3 = Wb2[:, :k], Wb3[:, :k]
         self.grad = torch.zeros(n, dtype=_F32)
         self.gWb1, self.gWb2, self.gWb3 = model._views(self.grad)
@@ -418,7 +436,7 @@ class _Adam:
         self.t = torch.zeros((), dtype=_F32)
 
     def step(self, params: torch.Tensor) -> None:
-        self.t += 1
+        self.t.add_(_ONE)
         torch._fused_adam_([params], [self.grad], [self.m], [self.v], [], [self.t], lr=self.lr, beta1=self.betas[0],
                            beta2=self.betas[1], weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
