@@ -14,7 +14,19 @@ import traceback
 from pathlib import Path
 from typing import Callable
 
+import pytest
+import torch
+
 GAMPS = Path(sys.executable).with_name("gamps")  # the console script of this venv
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """One torch thread, as the runner and its workers use (import it into a test module)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def run_at_once(targets: list[Callable[[], None]], timeout: float = 120.0) -> None:

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-import torch
 
 import gamps_cli.store as store_mod
 from gamps_cli import pipeline
@@ -24,18 +23,10 @@ from gamps_cli.report import sources, summary, tables
 from gamps_cli.runner import RunSpec, execute, plan
 from gamps_cli.store import Store, StoreBusyError
 from gamps_cli.train import make_config
-from processes import gamps, run_at_once
+from processes import gamps, run_at_once, one_torch_thread  # noqa: F401 (an autouse fixture)
 
 GRID = get_domain("gridworld")
 SEEDS = [0, 1, 2]
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def open_store(home: Path, **kw) -> Store:

@@ -15,26 +15,17 @@ from pathlib import Path
 
 import pytest
 import sqlalchemy as sa
-import torch
 
 import gamps_cli.store as store_mod
 from gamps_cli.errors import SchemaError
 from gamps_cli.runner import RunSpec, execute, plan
 from gamps_cli.store import Store
 from gamps_cli.train import load_state, make_config, run_loop
-from processes import run_at_once
+from processes import run_at_once, one_torch_thread  # noqa: F401 (an autouse fixture)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "store-schema3"
 GAMPS_SPEC = RunSpec(make_config("gamps", "gridworld", 5, 3), 0)  # interrupted after iteration 1 in the fixture
 GPOMDP_SPEC = RunSpec(make_config("gpomdp", "gridworld", 5, 2), 0)  # finished twice (runs 1 and 2)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def copy_fixture(tmp_path: Path) -> Path:

@@ -1,0 +1,330 @@
+"""Run lifecycle (gamps_cli.runner with the store's leases): runs that cannot start or
+raise are recorded failed and block nothing; leases keep a live process's runs from
+others and let --resume take over the runs of a process that is gone; SIGINT / SIGTERM
+stop at the end of an iteration and SIGKILL loses nothing committed, with 1 and 2
+workers, and workers never outlive their parent. The kill tests run the real `gamps`
+console script and compare the resumed runs with an uninterrupted reference, number for
+number."""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import signal
+import sqlite3
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import sqlalchemy as sa
+from typer.testing import CliRunner
+
+import gamps_cli.runner as runner_mod
+from gamps_cli.cli import app
+from gamps_cli.runner import Job, ResumeError, RunSpec, execute, plan
+from gamps_cli.store import LEASE_SECONDS, LeaseLostError, RunRow, Store, pid_alive, utcnow
+from gamps_cli.train import load_state, make_config
+from processes import children_of, gamps, wait_until, one_torch_thread  # noqa: F401 (an autouse fixture)
+
+COLUMNS = ["seed", "k", "return", "grad_norm", "ess", "fit_loss"]
+
+
+def open_store(home: Path) -> Store:
+    return Store(f"sqlite:///{home / 'gamps.db'}", home)
+
+
+def specs(algo: str = "gamps", n: int = 20, k: int = 2, seeds=(0,)) -> list[RunSpec]:
+    return [RunSpec(make_config(algo, "gridworld", n, k), s) for s in seeds]
+
+
+def cli(home: Path, *args) -> "CliRunner.Result":
+    env = {"GAMPS_DB": None, "GAMPS_HOME": None, "GAMPS_EXPERIMENTS": None}
+    return CliRunner().invoke(app, ["--home", str(home), "--db", f"sqlite:///{home / 'gamps.db'}", *map(str, args)], env=env)
+
+
+def frame(store: Store) -> pd.DataFrame:
+    df = store.iterations_frame()
+    return df[COLUMNS].sort_values(["seed", "k"]).reset_index(drop=True)
+
+
+# =========================================================================== runs that cannot start
+TRAIN = ("train", "-a", "gamps", "--env", "gridworld", "-n", 20, "-k", 2, "--seed", 0, "--format", "json")
+
+
+def test_train_on_a_deleted_dataset_is_failed_and_blocks_no_rerun(tmp_path):
+    assert cli(tmp_path, "collect", "gridworld", "--n", 20, "--seeds", 1).exit_code == 0
+    store = open_store(tmp_path)
+    path = tmp_path / store.datasets()[0].path
+    path.unlink()
+    r = cli(tmp_path, *TRAIN)
+    assert r.exit_code == 0, r.output
+    (run,) = store.runs()
+    assert run.status == "failed" and "missing" in run.reason and str(path) in run.reason
+    assert run.lease_pid is None and run.finished_at is not None
+    again = cli(tmp_path, *TRAIN)  # a plain rerun: skipped, not "unfinished: pass --resume"
+    assert again.exit_code == 0 and '"skipped": true' in again.stdout and '"status": "failed"' in again.stdout
+    assert cli(tmp_path, "collect", "gridworld", "--n", 20, "--seeds", 1).exit_code == 0  # restores the file
+    assert path.is_file()
+    forced = cli(tmp_path, *TRAIN[:-2], "--force", "--format", "json")
+    assert forced.exit_code == 0 and '"status": "finished"' in forced.stdout
+    assert [r.status for r in store.runs()] == ["finished"]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_run_that_dies_in_its_first_iteration_is_failed_and_the_others_go_on(tmp_path, workers):
+    """A job whose checkpoint is unreadable raises before its first iteration (in
+    process, or in its worker): failed with the reason; the other run finishes."""
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(seeds=(0, 1)))
+    broken = Job(jobs[0].spec, jobs[0].run_id, jobs[0].dataset, b"not a checkpoint", 1)
+    outcomes = {o.seed: o for o in execute(store, [broken, jobs[1]], workers=workers)}
+    assert outcomes[0].status == "failed" and "UnpicklingError" in outcomes[0].reason
+    assert outcomes[1].status == "finished"
+    assert {r.seed: r.status for r in store.runs()} == {0: "failed", 1: "finished"}
+    assert store.iterations_frame([jobs[0].run_id]).empty
+    assert all(r.lease_pid is None for r in store.runs())
+
+
+# =========================================================================== leases
+@pytest.fixture
+def other_process():
+    """A live process of this host that is not us (its pid owns leases in these tests)."""
+    p = subprocess.Popen(["sleep", "120"])
+    yield p
+    p.kill()
+    p.wait()
+
+
+def lease_to(store: Store, run_id: int, host: str, pid: int, age: float = 0.0) -> RunRow:
+    with store.session() as s:
+        s.execute(sa.update(RunRow).where(RunRow.id == run_id).values(
+            status="running", lease_host=host, lease_pid=pid, heartbeat_at=utcnow() - dt.timedelta(seconds=age)))
+    return store.get_run(run_id)
+
+
+@pytest.fixture
+def interrupted_run(tmp_path):
+    """A store with one run interrupted after iteration 0."""
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(k=3))
+
+    def stop(run_id, rec):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        execute(store, jobs, on_iteration=stop)
+    return store, store.runs()[0]
+
+
+def test_a_run_a_live_process_holds_is_left_alone(interrupted_run, other_process):
+    store, run = interrupted_run
+    host = run.host
+    lease_to(store, run.id, host, other_process.pid)
+    jobs, done = plan(store, specs(k=3))  # plain: skipped, naming the owner
+    assert jobs == [] and [(o.run_id, o.status, o.skipped) for o in done] == [(run.id, "running", True)]
+    assert f"pid {other_process.pid}" in done[0].reason and host in done[0].reason
+    for kw in ({"resume": True}, {"force": True}):
+        with pytest.raises(ResumeError, match=f"run {run.id} by host {host} pid {other_process.pid}"):
+            plan(store, specs(k=3), **kw)
+    assert store.get_run(run.id).lease_pid == other_process.pid  # untouched
+    other_process.kill()
+    other_process.wait()
+    assert not pid_alive(other_process.pid)
+    jobs, done = plan(store, specs(k=3), resume=True)  # its owner is gone: taken over at once
+    assert [(j.run_id, j.start_k) for j in jobs] == [(run.id, 1)] and done == []
+    assert store.get_run(run.id).lease_pid == os.getpid()
+    (out,) = execute(store, jobs)
+    assert out.status == "finished" and store.iterations_frame()["k"].tolist() == [0, 1, 2, 3]
+
+
+def test_a_lease_of_another_host_holds_until_it_expires(interrupted_run):
+    store, run = interrupted_run
+    lease_to(store, run.id, "elsewhere", 4242, age=LEASE_SECONDS / 2)
+    with pytest.raises(ResumeError, match="host elsewhere pid 4242"):
+        plan(store, specs(k=3), resume=True)
+    lease_to(store, run.id, "elsewhere", 4242, age=LEASE_SECONDS + 1)
+    jobs, _ = plan(store, specs(k=3), resume=True)
+    assert [j.run_id for j in jobs] == [run.id]
+
+
+def test_two_resumes_take_a_run_over_once(interrupted_run):
+    store, run = interrupted_run
+    seen = store.get_run(run.id)
+    assert store.take_over_run(seen)
+    assert not store.take_over_run(seen)  # what the other --resume read is stale
+
+
+def test_a_process_whose_run_was_taken_over_writes_nothing_more(interrupted_run):
+    store, run = interrupted_run
+    assert store.take_over_run(store.get_run(run.id))
+    lease_to(store, run.id, "elsewhere", 4242)  # taken over while we were stopped
+    with pytest.raises(LeaseLostError, match="elsewhere pid 4242 holds it"):
+        store.record_iteration(run.id, k=1, ret=-1.0, grad_norm=1.0, ess=1.0, fit_loss=None, times={},
+                               iterations_done=2, checkpoint=b"x")
+    assert store.iterations_frame([run.id])["k"].tolist() == [0]
+    assert not store.end_run(run.id, "finished")
+    assert store.get_run(run.id).lease_host == "elsewhere"
+
+
+def test_the_heartbeat_renews_the_leases(interrupted_run, monkeypatch):
+    store, run = interrupted_run
+    lease_to(store, run.id, run.host, os.getpid(), age=30)
+    old = store.get_run(run.id).heartbeat_at
+    monkeypatch.setattr(runner_mod, "HEARTBEAT_SECONDS", 0.02)
+    with runner_mod._Heartbeat(store, [run.id]):
+        wait_until(lambda: store.get_run(run.id).heartbeat_at > old + dt.timedelta(seconds=25), 5, "a heartbeat")
+
+
+# =========================================================================== signals and kills
+KILL_SPECS = dict(algo="gamps", n=300, k=60, seeds=(0, 1))
+KILL_ARGS = ("train", "-a", "gamps", "--env", "gridworld", "-n", 300, "-k", 60, "--seeds", 2)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> pd.DataFrame:
+    store = open_store(tmp_path_factory.mktemp("reference"))
+    execute(store, plan(store, specs(**KILL_SPECS))[0])
+    return frame(store)
+
+
+def stored_iterations(home: Path) -> int:
+    try:
+        con = sqlite3.connect(f"file:{home / 'gamps.db'}?mode=ro", uri=True)
+    except sqlite3.OperationalError:  # not created yet
+        return 0
+    try:
+        return con.execute("SELECT count(*) FROM iterations").fetchone()[0]
+    except sqlite3.OperationalError:  # no tables yet
+        return 0
+    finally:
+        con.close()
+
+
+def start_and_signal(home: Path, sig: int, workers: int, resume: bool = False) -> tuple[subprocess.Popen, list[int]]:
+    """`gamps train` until a few more iterations are stored (and its workers run), then
+    ``sig``; returns the ended process and the worker pids it had."""
+    base = stored_iterations(home)
+    p = gamps(home, *KILL_ARGS, "--workers", workers, *(["--resume"] if resume else []))
+    try:
+        wait_until(lambda: stored_iterations(home) >= base + 3 or p.poll() is not None, 120, "iterations")
+        assert p.poll() is None, f"the run ended before the signal: {p.communicate()}"
+        kids = [c for c in children_of(p.pid) if "gamps-worker" in _cmdline(c) or "spawn_main" in _cmdline(c)]
+        p.send_signal(sig)
+        p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p, kids
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def check_consistent(store: Store) -> None:
+    """Every run's stored state ends at an iteration boundary: its checkpoint is the
+    state after its last stored iteration."""
+    its = store.iterations_frame()
+    for run in store.runs():
+        ks = its.loc[its["run_id"] == run.id, "k"].tolist()
+        assert ks == list(range(len(ks))), f"run {run.id}: iterations {ks}"
+        assert run.iterations_done == len(ks)
+        if ks:
+            assert load_state(run.checkpoint)["k"] == len(ks)
+
+
+def test_sigterm_stops_at_the_end_of_an_iteration_and_resumes_exactly(tmp_path, reference):
+    p, _ = start_and_signal(tmp_path, signal.SIGTERM, workers=1)
+    assert p.returncode == 130
+    store = open_store(tmp_path)
+    assert {r.status for r in store.runs()} == {"interrupted"} and all(r.lease_pid is None for r in store.runs())
+    check_consistent(store)
+    assert cli(tmp_path, *KILL_ARGS).exit_code == 2  # unfinished: a plain rerun asks for --resume
+    execute(store, plan(store, specs(**KILL_SPECS), resume=True)[0])
+    pd.testing.assert_frame_equal(frame(store), reference)
+
+
+def test_sigkill_of_the_parent_kills_its_workers_and_resume_continues(tmp_path, reference):
+    """The parent is killed with SIGKILL while its two workers compute: they die with it
+    (before schema 4 they ran on for ever); its runs stay `running` under the dead pid's
+    lease, and --resume takes them over at once."""
+    p, kids = start_and_signal(tmp_path, signal.SIGKILL, workers=2)
+    assert p.returncode == -signal.SIGKILL
+    assert len(kids) == 2, f"expected 2 worker processes, saw {[_cmdline(k) for k in kids]}"
+    wait_until(lambda: not any(pid_alive(k) for k in kids), 10, "the workers to die with their parent")
+    store = open_store(tmp_path)
+    runs = store.runs()
+    assert {r.status for r in runs} == {"running"} and {r.lease_pid for r in runs} == {p.pid}
+    check_consistent(store)
+    jobs, _ = plan(store, specs(**KILL_SPECS), resume=True)
+    assert len(jobs) == 2
+    execute(store, jobs)
+    pd.testing.assert_frame_equal(frame(store), reference)
+
+
+SIGNALS = {"SIGKILL": signal.SIGKILL, "SIGINT": signal.SIGINT, "SIGTERM": signal.SIGTERM}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("sig", list(SIGNALS))
+def test_kill_resume_cycles_through_the_command_line(tmp_path, reference, sig, workers):
+    """Two cycles of `gamps train` (then `--resume`) stopped by the signal, and a last
+    `--resume` to the end: the runs equal the uninterrupted reference."""
+    for cycle in range(2):
+        p, kids = start_and_signal(tmp_path, SIGNALS[sig], workers=workers, resume=cycle > 0)
+        assert p.returncode == (-signal.SIGKILL if sig == "SIGKILL" else 130)
+        wait_until(lambda: not any(pid_alive(k) for k in kids), 10, "the workers to end")
+        check_consistent(open_store(tmp_path))
+    last = gamps(tmp_path, *KILL_ARGS, "--workers", workers, "--resume")
+    out, err = last.communicate(timeout=300)
+    assert last.returncode == 0, err
+    store = open_store(tmp_path)
+    assert {r.status for r in store.runs()} == {"finished"}
+    pd.testing.assert_frame_equal(frame(store), reference)
+
+
+def test_a_process_set_to_die_with_its_parent_dies_with_it():
+    """runner._die_with_parent (PR_SET_PDEATHSIG) alone, in a child that never touches a
+    pipe (which would otherwise end it at its next message): its parent is killed with
+    SIGKILL, and it dies too."""
+    r, w = os.pipe()
+    parent = os.fork()
+    if parent == 0:  # the parent to be killed: starts a child that sleeps for ever
+        os.close(r)
+        child = os.fork()
+        if child == 0:
+            try:
+                runner_mod._die_with_parent(os.getppid())
+                os.write(w, b"ready\n")
+                signal.pause()
+            finally:
+                os._exit(0)
+        os.write(w, f"{child}\n".encode())
+        signal.pause()
+        os._exit(0)
+    os.close(w)
+    with os.fdopen(r) as lines:
+        first, second = lines.readline().strip(), lines.readline().strip()
+    child = int(first if first != "ready" else second)
+    assert pid_alive(child)
+    os.kill(parent, signal.SIGKILL)
+    os.waitpid(parent, 0)
+    wait_until(lambda: not pid_alive(child), 10, "the child to die with its parent")
+
+
+def test_a_process_whose_parent_is_already_gone_exits():
+    """The parent died before PR_SET_PDEATHSIG took effect: the parent pid has changed."""
+    pid = os.fork()
+    if pid == 0:
+        try:
+            runner_mod._die_with_parent(os.getppid() + 1_000_000)  # not its parent
+        finally:
+            os._exit(0)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 1
