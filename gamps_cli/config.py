@@ -7,14 +7,14 @@ then the copy shipped beside the package (the repository's).
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from gamps_cli.errors import ConfigError
+from gamps_cli.validate import SETTINGS, setting
 
 PACKAGED = Path(__file__).resolve().parents[1] / "experiments.toml"
 
@@ -54,35 +54,11 @@ class Experiment:
         return dataclasses.asdict(self)
 
 
-_FIELDS = {f.name: f for f in dataclasses.fields(Experiment)}
-def _positive_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-
-
-def _positive_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v > 0
-
-
-EXTRA_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "policy_lr": (_positive_number, "a positive finite number"),
-    "model_lr": (_positive_number, "a positive finite number"),
-    "baseline": (lambda v: v in ("none", "optimal"), '"none" or "optimal"'),
-    "rollouts": (_positive_int, "a positive integer"),
-    "rollout_horizon": (_positive_int, "a positive integer"),
-    "eval_episodes": (_positive_int, "a positive integer"),
-    "min_ess_ratio": (lambda v: _positive_number(v) and v <= 1, "a number in (0, 1]"),
-    "model_fit": (lambda v: v in ("adam", "exact"), '"adam" (the paper\'s Adam fit) or "exact" (the argmax)'),
-    "model_steps": (_positive_int, "a positive integer"),
-    "record_bounds": (lambda v: isinstance(v, bool), "true or false"),
-    "model_epochs": (_positive_int, "a positive integer"),
-    "model_patience": (_positive_int, "a positive integer"),
-    "model_batch": (_positive_int, "a positive integer"),
-    "oracle_transitions": (_positive_int, "a positive integer"),
-}
-"""Settings kept in ``Experiment.extra`` (read by the stages that use them), each with its
-check and what a valid value is."""
-EXTRA_KEYS = frozenset(EXTRA_CHECKS)
-_TYPES = {"runs": int, "n_trajectories": int, "n_validation": int, "policy_seed": int, "iterations": int}
+_FIELDS = {f.name for f in dataclasses.fields(Experiment)} - {"name", "extra"}
+EXTRA_KEYS = frozenset(k for k, st in SETTINGS.items() if st.extra)
+"""Settings kept in ``Experiment.extra`` (read by the stages that use them); every key's
+check is in :data:`gamps_cli.validate.SETTINGS`, shared with the commands' options."""
+VALID_KEYS = tuple(sorted(_FIELDS | EXTRA_KEYS))
 
 
 def experiments_path(path: str | os.PathLike | None = None) -> Path:
@@ -101,10 +77,21 @@ def load_experiments(path: str | os.PathLike | None = None) -> tuple[dict[str, E
     """All experiments of the file and the name of the default one."""
     p = experiments_path(path)
     try:
-        raw = tomllib.loads(p.read_text())
+        data = p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"cannot read the experiments file {str(p)!r} ({e.strerror}): fix --experiments / GAMPS_EXPERIMENTS") from None
+    try:
+        source = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data[: e.start].count(b"\n") + 1
+        raise ConfigError(f"{p} is not UTF-8 text (byte {data[e.start]:#04x} on line {line}): save it as UTF-8") from None
+    try:
+        raw = tomllib.loads(source)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p} is not valid TOML ({e}): fix the file") from None
+        raise ConfigError(f"{p} is not valid TOML ({_one_line(e)}): fix the file") from None
     default = raw.pop("default", None)
+    if default is not None and not isinstance(default, str):
+        raise ConfigError(f"{p}: default = {default!r} must be a string naming an experiment")
     out: dict[str, Experiment] = {}
     for name, table in raw.items():
         if not isinstance(table, dict):
@@ -115,39 +102,22 @@ def load_experiments(path: str | os.PathLike | None = None) -> tuple[dict[str, E
     return out, default
 
 
+def _one_line(e: Exception) -> str:
+    return " ".join(str(e).split())
+
+
 def _parse(name: str, table: dict[str, Any], p: Path) -> Experiment:
     kwargs: dict[str, Any] = {"name": name, "extra": {}}
     for key, value in table.items():
-        if key in EXTRA_KEYS:
-            check, valid = EXTRA_CHECKS[key]
-            if not check(value):
-                raise ConfigError(f"{p}: [{name}] {key} = {value!r} is invalid: give {valid}")
-            kwargs["extra"][key] = value
-            continue
-        if key not in _FIELDS or key in ("name", "extra"):
-            valid = sorted((set(_FIELDS) - {"name", "extra"}) | EXTRA_KEYS)
-            raise ConfigError(f"{p}: [{name}] has unknown key {key!r}: valid keys are {', '.join(valid)}")
-        if key in _TYPES and (not isinstance(value, int) or isinstance(value, bool)):
-            raise ConfigError(f"{p}: [{name}] {key} = {value!r} must be an integer")
-        if key in ("weightings", "algos"):
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise ConfigError(f"{p}: [{name}] {key} must be a list of strings, got {value!r}")
-            value = tuple(value)
-        if key == "sizes":
-            if not isinstance(value, list) or not all(isinstance(v, int) and v > 0 for v in value):
-                raise ConfigError(f"{p}: [{name}] sizes must be a list of positive integers, got {value!r}")
-            value = tuple(value)
-        if key == "q":
-            try:
-                value = float(value)
-            except ValueError:
-                raise ConfigError(f"{p}: [{name}] q = {value!r} must be a number >= 1 or 'inf'") from None
-        kwargs[key] = value
+        if key not in SETTINGS:
+            raise ConfigError(f"{p}: [{name}] has unknown key {key!r}: valid keys are {', '.join(VALID_KEYS)}")
+        checked = setting(key, value, name=f"{p}: [{name}] {key}", error=ConfigError)
+        if SETTINGS[key].extra:
+            kwargs["extra"][key] = value  # as written (an int stays an int: run config hashes keep their value)
+        else:
+            kwargs[key] = checked
     if "env" not in kwargs:
         raise ConfigError(f"{p}: [{name}] lacks the required key env")
-    for key in ("runs", "n_trajectories"):
-        if key in kwargs and kwargs[key] <= 0:
-            raise ConfigError(f"{p}: [{name}] {key} = {kwargs[key]} must be positive")
     return Experiment(**kwargs)
 
 

@@ -15,6 +15,7 @@ import pandas as pd
 import torch
 
 from gamps_cli.errors import CorruptArtifactError
+from gamps_cli.validate import EnvBounds
 
 COLUMNS = ("trajectory", "t", "reward", "terminated", "truncated", "behaviour_logp")
 
@@ -75,8 +76,11 @@ class TrajectoryBatch:
         return pd.DataFrame(cols)
 
     @classmethod
-    def from_frame(cls, df: pd.DataFrame, source: str = "dataset") -> "TrajectoryBatch":
-        """Inverse of :meth:`to_frame`; raises :class:`CorruptArtifactError` on bad tables."""
+    def from_frame(cls, df: pd.DataFrame, source: str = "dataset", *, bounds: EnvBounds | None = None) -> "TrajectoryBatch":
+        """Inverse of :meth:`to_frame`; raises :class:`CorruptArtifactError` on bad tables:
+        missing columns, duplicate or missing time steps, non-finite floats, and -- given
+        the env's ``bounds`` (:func:`gamps_cli.validate.env_bounds`) -- states, actions or
+        time steps outside the env's ranges."""
         missing = [c for c in COLUMNS if c not in df.columns]
         if missing or not _has(df, "state") or not _has(df, "action") or not _has(df, "next_state"):
             raise CorruptArtifactError(f"{source} lacks the columns {missing or 'state/action/next_state'}: "
@@ -90,6 +94,7 @@ class TrajectoryBatch:
         mask[traj, t] = True
         if int(mask.sum()) != len(df) or bool((mask[:, 1:] & ~mask[:, :-1]).any()):
             raise CorruptArtifactError(f"{source} has duplicate or missing time steps: delete it and rerun the stage that made it")
+        check_content(df, traj, t, source, bounds)
 
         def pad(values: np.ndarray) -> torch.Tensor:
             v = torch.from_numpy(np.array(values, copy=True))
@@ -107,6 +112,60 @@ class TrajectoryBatch:
             logp_b_NT=pad(df["behaviour_logp"].to_numpy(np.float64)),
             mask_NT=mask,
         )
+
+
+def check_content(df: pd.DataFrame, traj: np.ndarray, t: np.ndarray, source: str, bounds: EnvBounds | None) -> None:
+    """Every float finite, flags boolean, and with ``bounds``: time steps below the
+    horizon, discrete states/actions integers in range, continuous observations of the
+    env's dimension within its observation space (actions: finite only, datasets store
+    the unclipped action the policy sampled)."""
+
+    def corrupt(what: str, i: int | None = None) -> None:
+        at = f" at trajectory {traj[i]}, t {t[i]}" if i is not None else ""
+        raise CorruptArtifactError(f"{source} holds {what}{at}: the file is corrupt or of another env; "
+                                   "delete it and rerun the stage that made it")
+
+    for col in df.columns:
+        v = df[col].to_numpy()
+        if col in ("terminated", "truncated") and v.dtype.kind != "b":
+            corrupt(f"a {col} column of type {v.dtype}, not boolean")
+        if v.dtype.kind == "f":
+            bad = ~np.isfinite(v)
+            if bad.any():
+                i = int(np.argmax(bad))
+                corrupt(f"a non-finite {col} ({v[i]})", i)
+    if bounds is None:
+        return
+    if int(t.max()) >= bounds.horizon:
+        i = int(np.argmax(t >= bounds.horizon))
+        corrupt(f"a time step {t[i]} beyond the env's horizon {bounds.horizon}", i)
+    if bounds.discrete:
+        for name, n in (("state", bounds.n_states), ("next_state", bounds.n_states), ("action", bounds.n_actions)):
+            if name not in df.columns:
+                corrupt(f"vector {name} columns where {bounds.env_id} has integer {name}s")
+            v = df[name].to_numpy()
+            if v.dtype.kind not in "iu":
+                corrupt(f"{name} values of type {v.dtype} where {bounds.env_id} has integer {name}s")
+            bad = (v < 0) | (v >= n)
+            if bad.any():
+                i = int(np.argmax(bad))
+                corrupt(f"{name} {v[i]}, outside {bounds.env_id}'s range 0..{n - 1}", i)
+        return
+    for name, dim in (("state", bounds.obs_dim), ("next_state", bounds.obs_dim), ("action", bounds.act_dim)):
+        v = _gather(df, name)
+        v = v.reshape(len(df), -1)
+        if v.shape[1] != dim:
+            corrupt(f"{name} vectors of dimension {v.shape[1]} where {bounds.env_id} has {dim}")
+        if v.dtype.kind != "f":
+            corrupt(f"{name} values of type {v.dtype} where {bounds.env_id} has floats")
+        if name == "action":
+            continue
+        low, high = np.asarray(bounds.obs_low), np.asarray(bounds.obs_high)
+        bad = ((v < low) | (v > high)).any(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            k = int(np.argmax((v[i] < low) | (v[i] > high)))
+            corrupt(f"{name} coordinate {k} = {v[i, k]:g}, outside {bounds.env_id}'s [{low[k]:g}, {high[k]:g}]", i)
 
 
 def _spread(cols: dict[str, np.ndarray], name: str, values: torch.Tensor) -> None:

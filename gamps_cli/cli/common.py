@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import json
 import math
+import os
 import sys
 from dataclasses import dataclass
 from enum import Enum
@@ -52,20 +54,100 @@ def globals_of(ctx: typer.Context) -> Globals:
 
 
 def handle_errors(fn: Callable) -> Callable:
-    """Turn library errors into a one-line message on stderr and a non-zero exit code."""
+    """Turn library errors, and file-system and database errors (a full disk, a path that
+    is not a directory, no permission), into a one-line message on stderr naming the path
+    and the fix, and exit code 2; Ctrl-C into exit code 130."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except GampsError as e:
-            err.print(f"error: {e}", markup=False, highlight=False)
-            raise typer.Exit(e.exit_code) from None
+            return _fail(str(e), e.exit_code)
         except KeyboardInterrupt:
             err.print("interrupted: what completed is stored; rerun with --resume to continue", markup=False)
             raise typer.Exit(130) from None
+        except OSError as e:
+            msg = os_error_message(e, _location(args, kwargs)[0])
+            if msg is None:
+                raise
+            return _fail(msg, 2)
+        except MemoryError:
+            return _fail("out of memory: use smaller sizes (--n, --seeds, --n-trajectories, rollouts) or fewer --workers", 2)
+        except Exception as e:
+            msg = database_error_message(e, _location(args, kwargs)[1])
+            if msg is None:
+                raise
+            return _fail(msg, 2)
 
     return wrapper
+
+
+def _fail(message: str, code: int):
+    err.print(f"error: {' '.join(message.split())}", markup=False, highlight=False, soft_wrap=True)
+    raise typer.Exit(code) from None
+
+
+FS_FIXES = {
+    errno.ENOSPC: "the disk is full: free space there, or point --home (GAMPS_HOME) / --db (GAMPS_DB) at another disk, then rerun",
+    errno.EDQUOT: "the disk quota is exhausted: free space there, or point --home / --db at another disk, then rerun",
+    errno.EACCES: "permission denied: make it writable, or point --home / --db / --out at a directory you can write",
+    errno.EPERM: "operation not permitted: make it writable, or point --home / --db / --out at a directory you can write",
+    errno.EROFS: "the file system is read-only: point --home / --db / --out at a writable directory",
+    errno.ENOTDIR: "a component of the path is a file, not a directory: give a path under a directory",
+    errno.EISDIR: "it is a directory: give a file name",
+    errno.EEXIST: "it exists and is not a directory: give a directory (or remove the file)",
+    errno.ENOENT: "no such file or directory: check the path",
+    errno.ENAMETOOLONG: "the path is too long: give a shorter path",
+    errno.ELOOP: "too many symbolic links: give a real path",
+    errno.EIO: "an I/O error of the device: check the disk, or point --home / --db at another one",
+    errno.EMFILE: "too many open files: raise `ulimit -n`, or use fewer --workers",
+}
+"""The file-system errors reported as one line (others are bugs and keep their traceback)."""
+
+
+def os_error_message(e: OSError, home: str = "") -> str | None:
+    """``PATH: reason (ERRNO): fix`` for a file-system error (without a path: the artifact
+    directory ``home``, where the stages write), None for other OSErrors."""
+    fix = FS_FIXES.get(e.errno)
+    if fix is None:
+        return None
+    paths = [str(p) for p in (e.filename, e.filename2) if p is not None]
+    where = " -> ".join(paths) if paths else (f"{home} (the artifact directory, --home)" if home else "writing a file")
+    return f"{where}: {e.strerror or os.strerror(e.errno)} ({errno.errorcode.get(e.errno, e.errno)}): {fix}"
+
+
+def database_error_message(e: Exception, location: str = "") -> str | None:
+    """One line for a database that cannot be written or read (full disk, read-only,
+    locked, unopenable), None for any other exception."""
+    from sqlalchemy.exc import OperationalError
+
+    if not isinstance(e, OperationalError):
+        return None
+    reason = str(getattr(e, "orig", e)).splitlines()[0]
+    low = reason.lower()
+    if "full" in low:
+        fix = "the disk of the database is full: free space there or point --db (GAMPS_DB) at another disk, then rerun"
+    elif "readonly" in low or "read-only" in low:
+        fix = "the database is read-only: make it writable or point --db at a writable path"
+    elif "locked" in low or "busy" in low:
+        fix = "another process holds the database: wait for it to finish, then rerun"
+    elif "unable to open" in low:
+        fix = "the database file cannot be opened: check that its directory exists and is writable (--db / --home)"
+    else:
+        fix = "check the database (--db / GAMPS_DB) and rerun"
+    return f"database {location or 'of the store'}: {reason}: {fix}"
+
+
+def _location(args, kwargs) -> tuple[str, str]:
+    """The artifact directory and database URL the command uses (for errors that name no path)."""
+    ctx = kwargs.get("ctx") or next((a for a in args if isinstance(a, typer.Context)), None)
+    if ctx is None:
+        return "", ""
+    g = globals_of(ctx)
+    if g._store is not None:
+        return str(g._store.home), g._store.url
+    return g.home or "", g.db or ""
 
 
 def progress(description: str, total: int) -> Progress:

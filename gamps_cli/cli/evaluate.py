@@ -6,7 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from gamps_cli import pipeline
+from gamps_cli import pipeline, validate
 from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
 from gamps_cli.cli.fit import experiment_datasets
 from gamps_cli.config import get_experiment
@@ -38,11 +38,11 @@ def evaluate_gradient(
     Example: gamps evaluate-gradient
     """
     g = globals_of(ctx)
+    model_ids = validate.ids("model id", model_ids)
     settings = {}
     if oracle_transitions is not None:
-        from gamps_cli.domains import check_positive
-
-        settings["oracle_transitions"] = check_positive("--oracle-transitions", oracle_transitions)
+        settings["oracle_transitions"] = validate.setting("oracle_transitions", oracle_transitions,
+                                                          name="--oracle-transitions")
     store = g.store()
     if experiment:
         exp = get_experiment(experiment, g.experiments)

@@ -6,10 +6,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from gamps_cli import pipeline
+from gamps_cli import pipeline, validate
 from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
 from gamps_cli.config import get_experiment
-from gamps_cli.weighting import WEIGHTINGS, check_weighting, parse_q
+from gamps_cli.domains import get_domain
+from gamps_cli.weighting import WEIGHTINGS
 
 
 @handle_errors
@@ -34,22 +35,24 @@ def fit_model(
     Example: gamps fit-model --weighting ml
     """
     g = globals_of(ctx)
+    dataset_ids = validate.ids("dataset id", dataset_ids)
+    if weighting is not None:
+        validate.weighting("--weighting", weighting)
+    qv = validate.q_norm("--q", q) if q is not None else None
+    if env is not None:
+        get_domain(env)
+    if model_fit is not None:
+        validate.setting("model_fit", model_fit, name="--model-fit")
+    if model_steps is not None:
+        validate.setting("model_steps", model_steps, name="--model-steps")
     exp = get_experiment(experiment, g.experiments) if experiment else None
     weightings = [weighting] if weighting else (list(exp.weightings) if exp else ["gamps"])
-    for w in weightings:
-        check_weighting(w)
-    qv = parse_q(q if q is not None else (exp.q if exp else 2.0))
+    qv = qv if qv is not None else (exp.q if exp else 2.0)
     settings = dict(exp.extra) if exp else {}
     if model_fit is not None:
-        if model_fit not in ("adam", "exact"):
-            from gamps_cli.errors import InvalidValueError
-
-            raise InvalidValueError(f"--model-fit {model_fit!r} is unknown: use adam or exact")
         settings["model_fit"] = model_fit
     if model_steps is not None:
-        from gamps_cli.domains import check_positive
-
-        settings["model_steps"] = check_positive("--model-steps", model_steps)
+        settings["model_steps"] = model_steps
     store = g.store()
     rows = experiment_datasets(store, exp) if exp else pipeline.select_datasets(store, dataset_ids, env)
     made = []
@@ -61,8 +64,6 @@ def fit_model(
 
 
 def experiment_datasets(store, exp):
-    from gamps_cli.domains import get_domain
-
     domain = get_domain(exp.env)
     rows = [store.find_dataset(domain.env_id, exp.n_trajectories, s, "train", exp.policy_seed) for s in range(exp.runs)]
     missing = [s for s, r in zip(range(exp.runs), rows) if r is None]

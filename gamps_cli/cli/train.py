@@ -6,35 +6,56 @@ from typing import Annotated, Optional
 
 import typer
 
+from gamps_cli import validate
 from gamps_cli.cli.common import Format, emit_rows, err, globals_of, handle_errors
 from gamps_cli.config import get_experiment
 
 
-def experiment_specs(exp, *, algo=None, n=None, iterations=None, seed=None, seeds=None, overrides=None):
-    """The (config, seed) grid of an experiment, with command-line overrides."""
-    from gamps_cli.domains import check_positive
+def experiment_specs(exp, *, algo=None, n=None, iterations=None, seed=None, seeds=None, overrides=None, workers=1):
+    """The (config, seed) grid of an experiment, with command-line overrides; refused
+    (before it is built) when its runs would not fit in memory with ``workers`` processes."""
     from gamps_cli.errors import InvalidValueError
     from gamps_cli.runner import RunSpec
-    from gamps_cli.train import ALGOS, check_algo, make_config
+    from gamps_cli.train import ALGOS, make_config
 
-    algos = [check_algo(algo)] if algo else list(exp.algos or ALGOS)
-    for a in algos:
-        check_algo(a)
-    sizes = [check_positive("--n-trajectories", n)] if n is not None else list(exp.sizes or (exp.n_trajectories,))
-    iters = check_positive("--iterations", iterations) if iterations is not None else exp.iterations
+    algos = [validate.algorithm("--algo", algo)] if algo else list(exp.algos or ALGOS)
+    sizes = [validate.count("--n-trajectories", n)] if n is not None else list(exp.sizes or (exp.n_trajectories,))
+    iters = validate.count("--iterations", iterations) if iterations is not None else exp.iterations
     if seed is not None and seeds is not None:
         raise InvalidValueError("give --seed S or --seeds K, not both")
-    if seed is not None and seed < 0:
-        raise InvalidValueError(f"--seed must be >= 0, got {seed}")
-    seed_list = [seed] if seed is not None else list(range(check_positive("--seeds", seeds) if seeds is not None else exp.runs))
+    seed_list = ([validate.seed("--seed", seed)] if seed is not None
+                 else range(validate.count("--seeds", seeds) if seeds is not None else exp.runs))
     settings = {"policy_seed": exp.policy_seed, "q": exp.q, **exp.extra}
     settings.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    specs = []
-    for size in sizes:
-        for a in algos:
-            cfg = make_config(a, exp.env, size, iters, **dict(settings))
-            specs.extend(RunSpec(cfg, s, exp.name) for s in seed_list)
-    return specs
+    cfgs = [make_config(a, exp.env, size, iters, **dict(settings)) for size in sizes for a in algos]
+    check_train_memory(exp.env, cfgs, len(seed_list), workers)
+    return [RunSpec(cfg, s, exp.name) for cfg in cfgs for s in seed_list]
+
+
+def check_train_memory(env: str, cfgs, n_seeds: int, workers: int) -> None:
+    """Refuse a grid (``cfgs`` x ``n_seeds`` runs) whose datasets and rollout tensors would
+    not fit in memory, naming the largest --seeds that does."""
+    b = validate.env_bounds(env)
+    extra = {} if b.discrete else {k: max(int(c.extra.get(k, 0)) for c in cfgs)
+                                   for k in ("rollouts", "rollout_horizon", "eval_episodes")}
+
+    sizes = [c.n_trajectories for c in cfgs]
+
+    def need(seeds: int, scale_to: int | None = None) -> int:
+        ns = sizes if scale_to is None else [scale_to] * len(sizes)
+        return validate.train_memory(b, sizes=ns, runs_per_size=seeds, workers=workers, **extra)
+
+    total = need(n_seeds)
+    if validate.fits(total):
+        return
+    if validate.fits(need(1)):
+        fix = f"use --seeds <= {validate.largest_fitting(need, n_seeds)}"
+    elif len(set(sizes)) == 1 and validate.fits(need(n_seeds, 1)):
+        fix = f"use --n-trajectories <= {validate.largest_fitting(lambda k: need(n_seeds, k), sizes[0])}"
+    else:
+        fix = "use a smaller --n-trajectories, fewer --seeds (or fewer rollouts / eval_episodes in the experiment)"
+    validate.check_memory(total, what=f"training {len(cfgs) * n_seeds} run(s) of {b.env_id} "
+                                      f"(N up to {max(c.n_trajectories for c in cfgs)}, {workers} worker(s))", fix=fix)
 
 
 class train_progress:
@@ -110,6 +131,9 @@ def train(
     from gamps_cli.runner import execute, plan
 
     g = globals_of(ctx)
+    check_train_options(algo=algo, env=env, n_trajectories=n_trajectories, iterations=iterations, seed=seed, seeds=seeds,
+                        workers=workers, min_ess_ratio=min_ess_ratio, baseline=baseline, policy_lr=policy_lr)
+    q = validate.q_norm("--q", q) if q is not None else None
     exp = get_experiment(experiment, g.experiments)
     if env is not None:
         from dataclasses import replace
@@ -124,12 +148,8 @@ def train(
             exp = replace(exp, env=env_id, extra=keep, sizes=(), n_trajectories=get_domain(env).default_n)
         else:
             exp = replace(exp, env=env_id)
-    specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seed=seed, seeds=seeds,
+    specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seed=seed, seeds=seeds, workers=workers,
                              overrides={"min_ess_ratio": min_ess_ratio, "baseline": baseline, "policy_lr": policy_lr, "q": q})
-    if workers <= 0:
-        from gamps_cli.errors import InvalidValueError
-
-        raise InvalidValueError(f"--workers must be a positive integer, got {workers}")
     store = g.store()
     jobs, done = plan(store, specs, resume=resume, force=force)
     if done:
@@ -139,3 +159,18 @@ def train(
         outcomes = execute(store, jobs, workers=workers, on_iteration=show.iteration, on_done=show.done)
     rows = [o.as_dict() for o in sorted(done + outcomes, key=lambda o: o.run_id)]
     emit_rows(rows, fmt, title="runs")
+
+
+def check_train_options(*, algo, env, n_trajectories, iterations, seed, seeds, workers, min_ess_ratio, baseline,
+                        policy_lr) -> None:
+    """The options as given, before the experiment is read (its values are checked by the
+    config loader)."""
+    from gamps_cli.domains import get_domain
+
+    if env is not None:
+        get_domain(env)
+    validate.given((validate.algorithm, "--algo", algo), (validate.count, "--n-trajectories", n_trajectories),
+                   (validate.count, "--iterations", iterations), (validate.seed, "--seed", seed),
+                   (validate.count, "--seeds", seeds), (validate.count, "--workers", workers),
+                   (validate.fraction, "--min-ess-ratio", min_ess_ratio), (validate.baseline, "--baseline", baseline),
+                   (validate.learning_rate, "--policy-lr", policy_lr))
