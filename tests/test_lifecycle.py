@@ -233,9 +233,10 @@ def check_consistent(store: Store) -> None:
     for run in store.runs():
         ks = its.loc[its["run_id"] == run.id, "k"].tolist()
         assert ks == list(range(len(ks))), f"run {run.id}: iterations {ks}"
-        assert run.iterations_done == len(ks)
+        # a finished run's last row is the final policy's return (k = K, no update)
+        assert run.iterations_done == len(ks) - (run.status == "finished")
         if ks:
-            assert load_state(run.checkpoint)["k"] == len(ks)
+            assert load_state(run.checkpoint)["k"] == run.iterations_done
 
 
 def test_sigterm_stops_at_the_end_of_an_iteration_and_resumes_exactly(tmp_path, reference):
@@ -328,3 +329,31 @@ def test_a_process_whose_parent_is_already_gone_exits():
             os._exit(0)
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 1
+
+
+def test_a_killed_worker_interrupts_its_run_and_the_others_go_on(tmp_path, reference):
+    """Both workers are killed with SIGKILL once each has stored an iteration: their runs
+    are interrupted with the cause (a pool of schema 3 waited for them for ever), a new
+    worker runs the third job, and --resume finishes the two as if nothing happened."""
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(**{**KILL_SPECS, "seeds": (0, 1, 2)}))
+    started: set[int] = set()
+
+    def kill_workers(run_id, rec):
+        started.add(run_id)
+        if len(started) == 2 and not getattr(kill_workers, "done", False):
+            kill_workers.done = True
+            for pid in children_of(os.getpid()):
+                if "spawn_main" in _cmdline(pid):
+                    os.kill(pid, signal.SIGKILL)
+
+    outcomes = {o.seed: o for o in execute(store, jobs, workers=2, on_iteration=kill_workers)}
+    killed = sorted(s for s, o in outcomes.items() if o.status == "interrupted")
+    assert len(killed) == 2 and all("worker process died (signal SIGKILL)" in outcomes[s].reason for s in killed)
+    assert [o.status for s, o in outcomes.items() if s not in killed] == ["finished"]
+    check_consistent(store)
+    jobs, _ = plan(store, specs(**{**KILL_SPECS, "seeds": (0, 1, 2)}), resume=True)
+    assert sorted(j.spec.seed for j in jobs) == killed
+    execute(store, jobs)
+    got = frame(store)
+    pd.testing.assert_frame_equal(got[got["seed"] < 2].reset_index(drop=True), reference)
