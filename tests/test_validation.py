@@ -613,8 +613,8 @@ def test_full_disk_for_the_database(tmp_path):
         before = row_counts(loc.db)
         _fill(mnt)
         for args in (["collect", "gridworld", "--n", "20", "--seed", "0"], ["train", "--experiment", "small"]):
-            line = assert_one_line_error(gamps(*loc.args(), *args), f"sqlite:///{loc.db}", "full")
-            assert "--db" in line
+            # SQLite says "database or disk is full" or, when its WAL cannot grow, "disk I/O error"
+            assert_one_line_error(gamps(*loc.args(), *args), f"sqlite:///{loc.db}", "free space there")
             assert row_counts(loc.db) == before
         (mnt / "filler").unlink()
         assert gamps(*loc.args(), "collect", "gridworld", "--n", "20", "--seed", "0")[0] == 0  # the store still works
@@ -629,7 +629,7 @@ def test_a_failed_commit_leaves_no_artifact_file(tmp_path):
         loc.experiments.write_text(SMALL_TOML)
         assert gamps(*loc.args(), "ls")[0] == 0
         _fill(mnt)
-        assert_one_line_error(gamps(*loc.args(), "collect", "gridworld", "--n", "20", "--seed", "0"), "full")
+        assert_one_line_error(gamps(*loc.args(), "collect", "gridworld", "--n", "20", "--seed", "0"), "free space there")
         assert files_under(loc.home) == []  # the dataset file of the failed insert is gone
 
 

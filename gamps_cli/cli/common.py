@@ -134,9 +134,25 @@ def database_error_message(e: Exception, location: str = "") -> str | None:
         fix = "another process holds the database: wait for it to finish, then rerun"
     elif "unable to open" in low:
         fix = "the database file cannot be opened: check that its directory exists and is writable (--db / --home)"
+    elif "i/o" in low:  # SQLite's word for a write the file system refused (a full disk among them)
+        free = _free_bytes(location)
+        room = f" ({free / 2**20:.1f} MiB free on its file system)" if free is not None else ""
+        fix = f"the database file could not be written{room}: free space there or check the disk, then rerun"
     else:
         fix = "check the database (--db / GAMPS_DB) and rerun"
     return f"database {location or 'of the store'}: {reason}: {fix}"
+
+
+def _free_bytes(url: str) -> int | None:
+    """Free bytes on the file system of a SQLite URL's file (None for other databases)."""
+    import shutil
+
+    if not url.startswith("sqlite:///"):
+        return None
+    try:
+        return shutil.disk_usage(os.path.dirname(os.path.abspath(url[len("sqlite:///"):])) or ".").free
+    except OSError:
+        return None
 
 
 def _location(args, kwargs) -> tuple[str, str]:
