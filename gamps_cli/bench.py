@@ -92,7 +92,10 @@ def bench_swimmer_iteration(n: int = 100, iterations: int = 3) -> dict[str, Any]
     time goes (estimated by timing each part on one chunk); the process's peak memory
     (``ru_maxrss``: imports, MuJoCo, the data and every iteration; run it in a fresh
     process for a clean figure, as ``main`` does). Iteration 0 fits from scratch, the next
-    ones warm-start; the targets apply to the slowest iteration."""
+    ones warm-start; the targets apply to the slowest iteration. ``cpu_s``: the process's
+    CPU time per iteration (well below the wall time: other work took this core); ``load``:
+    the 1-minute load average after it (above 1: other processes ran on the 2 cores, which
+    slows this one down even at 100 % CPU, through the shared caches)."""
     import resource
 
     from gamps_cli.domains import data_rng
@@ -110,8 +113,10 @@ def bench_swimmer_iteration(n: int = 100, iterations: int = 3) -> dict[str, Any]
         B = batch.n_transitions
         per_iter = []
         for _ in range(iterations):
+            cpu0 = time.process_time()
             rec, _ = loop.step()
-            per_iter.append({"phases_s": rec.times, "fit_epochs": rec.metrics.get("fit_iterations"),
+            per_iter.append({"phases_s": rec.times, "cpu_s": time.process_time() - cpu0, "load": os.getloadavg()[0],
+                             "fit_epochs": rec.metrics.get("fit_iterations"),
                              "fit_stopped_early": rec.metrics.get("fit_converged"), "fit_loss": rec.fit_loss})
         model, policy = loop.model, loop.policy
         h = model.hidden
@@ -171,17 +176,20 @@ def _swimmer_verdict(sw: dict[str, Any]) -> list[str]:
     """One line per missed swimmer target, naming the phase and why."""
     out, worst, parts = [], sw["slowest"], sw["rollout_parts_s"]
     ph = worst["phases_s"]
+    share = worst["cpu_s"] / ph["total"]
+    busy = (f" (the machine was busy: load average {worst['load']:.1f}, this process had {100 * share:.0f} % of a core)"
+            if share < 0.9 or worst["load"] > 1.5 else "")
     if ph["total"] >= TARGETS["swimmer_iteration_s"]:
         top = max((k for k in ph if k != "total"), key=ph.get)
         why = (f"{worst['fit_epochs']} epochs (SPEC: up to 300, the loss still improving) x "
                f"{sw['fit_minibatches_per_epoch']} minibatches at {worst['fit_us_per_step']:.0f} us per Adam step "
                f"(a hand-written float32 step of ~35 small torch ops, about half of it dispatch overhead)"
                if top == "fit" else f"{ph[top]:.2f} s")
-        out.append(f"swimmer iteration {ph['total']:.2f} s >= {TARGETS['swimmer_iteration_s']:.0f} s: "
+        out.append(f"swimmer iteration {ph['total']:.2f} s >= {TARGETS['swimmer_iteration_s']:.0f} s{busy}: "
                    f"the largest phase is {top}: {why}")
     if sw["min_rollout_gflops"] < TARGETS["swimmer_rollout_min_gflops"]:
         out.append(f"swimmer rollout phase (Q) {sw['min_rollout_gflops']:.1f} GFLOP/s < "
-                   f"{TARGETS['swimmer_rollout_min_gflops']:.0f}: its MLP's products alone run at "
+                   f"{TARGETS['swimmer_rollout_min_gflops']:.0f}{busy}: its MLP's products alone run at "
                    f"{parts['mlp_gflops_matrix_products_only']:.0f} GFLOP/s, but the phase also spends "
                    f"{parts['draws']:.2f} s on the up-front draws (torch's CPU normal generator, "
                    f"{sw['transitions'] * sw['rollouts'] * sw['rollout_horizon'] * 12 / 1e6:.0f}M normals), "
@@ -298,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"({r['fit_epochs']} epochs, {r['fit_us_per_step']:.0f} us/step) + Q {r['phases_s']['q']:.2f} s "
                   f"({r['rollout_gflops']:.1f} GFLOP/s) + rest "
                   f"{r['phases_s']['total'] - r['phases_s']['fit'] - r['phases_s']['q']:.2f} s "
-                  f"(of which real-env evaluation {r['phases_s']['evaluate']:.2f} s)")
+                  f"(of which real-env evaluation {r['phases_s']['evaluate']:.2f} s); CPU time "
+                  f"{r['cpu_s']:.2f} s ({100 * r['cpu_s'] / r['phases_s']['total']:.0f} % of the wall time)")
         p = sw["rollout_parts_s"]
         print(f"  rollout phase, parts timed alone: draws {p['draws']:.2f} s, model {p['model_sample_next']:.2f} s "
               f"(products alone {p['model_matrix_products_only']:.2f} s, {p['mlp_gflops_matrix_products_only']:.0f} GFLOP/s), "
