@@ -41,6 +41,7 @@ from typing import Any, Callable, Iterator
 import sqlalchemy as sa
 import torch
 
+from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.errors import GampsError, InvalidValueError
 from gamps_cli.store import DatasetRow, Lease, RunRow, Store
@@ -314,6 +315,16 @@ def execute(
                     status, reason, False, finals.get(rid)) for rid, (status, reason) in results.items()]
 
 
+def _start(store: Store, j: Job) -> TrajectoryBatch:
+    """What a job needs to start -- its dataset, and its checkpoint checked -- or the
+    reason it cannot (a missing or corrupt file, an unreadable checkpoint)."""
+    if j.checkpoint is not None:
+        from gamps_cli.validate import checkpoint_state
+
+        checkpoint_state(j.checkpoint, run_id=j.run_id, max_k=j.spec.cfg.iterations)
+    return store.load_dataset(j.dataset)
+
+
 def _execute_here(store: Store, jobs: list[Job], write, end, stop: _Stop) -> None:
     for j in jobs:
         def emit(rec: IterationRecord, state: bytes, rid: int = j.run_id) -> None:
@@ -324,7 +335,7 @@ def _execute_here(store: Store, jobs: list[Job], write, end, stop: _Stop) -> Non
             stop.check()
 
         try:
-            batch = store.load_dataset(j.dataset)
+            batch = _start(store, j)
             status, reason = "finished", run_loop(j.spec.cfg, batch, j.spec.seed, emit, j.checkpoint)
         except _WriteFailed as e:
             raise e.__cause__ from None
@@ -416,14 +427,21 @@ def _execute_pool(store: Store, jobs: list[Job], workers: int, write, end, stop:
         while pending and not stop.requested:
             j = pending.popleft()
             try:
-                batch = store.load_dataset(j.dataset)
+                batch = _start(store, j)
             except Exception as e:  # the run cannot start: recorded, the others go on
                 finish(j.run_id, "failed", failure_reason(e))
                 continue
+            try:
+                w.conn.send((j.spec.cfg, batch, j.spec.seed, j.run_id, j.checkpoint))
+            except OSError:  # it died meanwhile: the job waits for the next worker
+                pending.appendleft(j)
+                return
             w.job, w.stored = j, False
-            w.conn.send((j.spec.cfg, batch, j.spec.seed, j.run_id, j.checkpoint))
             return
-        w.conn.send(None)  # nothing left for it: it exits
+        try:
+            w.conn.send(None)  # nothing left for it: it exits
+        except OSError:
+            pass
 
     def handle(w: _Worker, msg) -> None:
         if msg[0] == "ready":

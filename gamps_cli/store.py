@@ -433,6 +433,19 @@ def pid_alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[-1].split()[0] != "Z"
 
 
+@functools.cache
+def _bounds_of(env_id: str):
+    """The env's state/action ranges that a stored dataset must respect (None for an env
+    no domain answers to: then only the table's own consistency is checked)."""
+    from gamps_cli.errors import UnknownEnvError
+    from gamps_cli.validate import env_bounds
+
+    try:
+        return env_bounds(env_id)
+    except UnknownEnvError:
+        return None
+
+
 _jitter = random.Random()  # backoff jitter (not the global random stream)
 
 
@@ -666,24 +679,44 @@ class Store:
             raise CorruptArtifactError(f"{what} file {path} fails its sha256 check (modified or corrupt): delete it and rerun the stage that made it")
         return data
 
-    def _inserting_with_artifact(self, make_row: Callable[[], Any], data: bytes, path_of) -> Callable[[Session], Any]:
-        """The insert of ``make_row()`` with ``data`` written atomically to ``path_of(row)``
-        (which may use the new id) and its sha256, in one transaction: a failure leaves
-        neither row nor file."""
+    def _add_with_artifact(self, make_row: Callable[[], Any], data: bytes, path_of,
+                           find: Callable[[], Any]) -> tuple[Any, bool]:
+        """Insert ``make_row()`` with ``data`` written atomically to ``path_of(row)`` (which
+        may use the new id) and its sha256, in one transaction -- a failure, the commit's
+        included, leaves neither row nor file -- or, when another process inserted its
+        identity first, that row (``find``); and whether it is new."""
+        sha = hashlib.sha256(data).hexdigest()
+        written: list[Path] = []
+
+        def drop_written() -> None:
+            # Only a file with our bytes: once the transaction is rolled back, another
+            # process may have taken the id, and with it the file name.
+            for path in written:
+                if path.is_file() and sha256_of(path) == sha:
+                    path.unlink(missing_ok=True)
+            written.clear()
+
         def insert(s: Session):
+            drop_written()  # of an attempt whose commit failed on a locked database
             row = make_row()
             s.add(row)
             s.flush()  # a duplicate fails here, before any file is written
             row.path = path_of(row)
+            path = self.artifact_path(row.path)
             try:
-                row.sha256 = atomic_write_bytes(self.artifact_path(row.path), data)
-                s.flush()
+                row.sha256 = atomic_write_bytes(path, data)
             except BaseException:
-                self.artifact_path(row.path).unlink(missing_ok=True)
+                path.unlink(missing_ok=True)  # the id is ours until the rollback: so is the name
                 raise
+            written.append(path)
+            s.flush()
             return row
 
-        return insert
+        try:
+            return self._get_or_add(insert, find)
+        except BaseException:
+            drop_written()
+            raise
 
     def artifact_ok(self, row: DatasetRow | ModelRow) -> bool:
         """Whether the row's file exists and matches its sha256."""
@@ -734,11 +767,10 @@ class Store:
                               train_id=train_id, config=config or {})
 
         short = env_id.split("/")[-1]
-        insert = self._inserting_with_artifact(
+        return self._add_with_artifact(
             make, self.dataset_bytes(batch),
-            lambda r: f"datasets/{r.id:06d}-{short}-n{batch.n_trajectories}-seed{seed}-{role}.parquet")
-        return self._get_or_add(insert, lambda: self.find_dataset(env_id, batch.n_trajectories, seed, role, policy_seed,
-                                                                  train_id))
+            lambda r: f"datasets/{r.id:06d}-{short}-n{batch.n_trajectories}-seed{seed}-{role}.parquet",
+            lambda: self.find_dataset(env_id, batch.n_trajectories, seed, role, policy_seed, train_id))
 
     def add_dataset(
         self, batch: TrajectoryBatch, *, env_id: str, seed: int, role: str, policy_seed: int,
@@ -786,7 +818,8 @@ class Store:
         except (pa.ArrowException, OSError) as e:
             raise CorruptArtifactError(f"dataset {row.id} file {self.artifact_path(row.path)} is not readable Parquet ({e}): "
                                        "delete it and rerun the stage that made it") from None
-        return TrajectoryBatch.from_frame(df, source=f"dataset {row.id} file {self.artifact_path(row.path)}")
+        return TrajectoryBatch.from_frame(df, source=f"dataset {row.id} file {self.artifact_path(row.path)}",
+                                          bounds=_bounds_of(row.env_id))
 
     # -- models ---------------------------------------------------------------
     def get_or_add_model(
@@ -807,9 +840,8 @@ class Store:
             with self.reading() as s:
                 return s.scalars(sa.select(ModelRow).where(ModelRow.dataset_id == dataset.id, ModelRow.fit_key == key)).first()
 
-        insert = self._inserting_with_artifact(make, self.model_bytes(state),
-                                               lambda r: f"models/{r.id:06d}-{weighting}-dataset{dataset.id}.pt")
-        return self._get_or_add(insert, find)
+        return self._add_with_artifact(make, self.model_bytes(state),
+                                       lambda r: f"models/{r.id:06d}-{weighting}-dataset{dataset.id}.pt", find)
 
     def add_model(
         self, *, dataset: DatasetRow, kind: str, weighting: str, q: float, state: dict[str, Any],
