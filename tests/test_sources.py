@@ -99,12 +99,19 @@ def test_experiment_grid_takes_the_latest_run_per_cell(store):
     assert S.runs_frame(store, **sel)["run_id"].tolist() == [1, 2, 3, 4]
     cov = S.grid_coverage(store, exp, n=20, iterations=3, seeds=2)
     assert cov.set_index("algo")["finished"].to_dict() == {"gamps": 2, "ml": 0, "reinforce": 2, "gpomdp": 0}
+    # One run per (config, seed) (the store's identity constraint): a cell whose run is not
+    # finished is left out, and kept with status=None.
+    store.set_run_status(1, "interrupted", "test")
+    try:
+        assert S.runs_frame(store, **sel)["run_id"].tolist() == [2, 3, 4]
+        assert S.runs_frame(store, **sel, status=None)["run_id"].tolist() == [1, 2, 3, 4]
+    finally:
+        store.set_run_status(1, "finished")
     old = store.get_run(1)
-    new = store.add_run(algo=old.algo, env_id=old.env_id, dataset_id=old.dataset_id, seed=old.seed, config=old.config,
+    new = store.add_run(algo=old.algo, env_id=old.env_id, dataset_id=old.dataset_id, seed=99, config=old.config,
                         config_hash=old.config_hash, experiment="another")
     try:
-        assert S.runs_frame(store, **sel)["run_id"].tolist() == [2, 3, 4]  # its latest run is not finished
-        assert S.runs_frame(store, **sel, status=None)["run_id"].tolist() == [2, 3, 4, new.id]
+        assert S.runs_frame(store, **sel)["run_id"].tolist() == [1, 2, 3, 4]  # seed 99 is outside the grid
         store.record_iteration(new.id, k=0, ret=-5.0, grad_norm=1.0, ess=10.0, fit_loss=0.5, times={"fit": 0.1},
                                iterations_done=1, checkpoint=b"", metrics={"bound": 2.5, "k": 99})
         it = S.iterations_frame(store, run_ids=[new.id], status=None)

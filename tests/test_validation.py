@@ -464,6 +464,7 @@ def test_checkpoints_of_a_real_run_load_and_broken_ones_name_the_run():
 @pytest.mark.parametrize("args, needles", [
     (["collect", "gridworld", "--n", "10", "--seed", "99999999999999999999"], ["--seed 99999999999999999999", "2^63 - 1"]),
     (["collect", "gridworld", "--n", "10", "--policy-seed", "-1"], ["--policy-seed -1", "seed"]),
+    (["show", "99999999999999999999"], ["ID = 99999999999999999999", "2^63 - 1"]),
     (["collect", "gridworld", "--n", "1000000000"], ["1000000000 trajectories", "GiB of memory", "available", "--n <="]),
     (["collect", "gridworld", "--n", "10", "--seeds", "10000000000000"], ["GiB", "--seeds <="]),
     (["collect", "gridworld", "--n", "10", "--validation", "-1"], ["--validation -1"]),
@@ -538,8 +539,6 @@ def test_a_dataset_with_a_non_finite_reward_is_a_corrupt_artifact(store, tmp_pat
     refused(loc, "fit-model", ds_id, "--weighting", "ml", needles=[f"dataset {ds_id}", str(path), "non-finite reward"])
 
 
-@pytest.mark.xfail(reason="store.load_dataset does not pass validate.env_bounds(row.env_id) to from_frame yet "
-                          "(store.py is another engineer's); the range checks themselves are tested above")
 def test_a_dataset_with_an_out_of_range_state_is_a_corrupt_artifact(store, tmp_path):
     loc, ds_id, path = _with_content(store, tmp_path, "state", 99)
     refused(loc, "fit-model", ds_id, "--weighting", "ml", needles=[f"dataset {ds_id}", "state 99"])
@@ -621,8 +620,6 @@ def test_full_disk_for_the_database(tmp_path):
         assert row_counts(loc.db)["datasets"] == 2
 
 
-@pytest.mark.xfail(reason="store._insert_with_artifact writes the file before the commit and does not remove it when "
-                          "the commit fails (store.py is another engineer's)")
 def test_a_failed_commit_leaves_no_artifact_file(tmp_path):
     with tmpfs(tmp_path / "mnt", "1m") as mnt:
         loc = Loc(tmp_path / "home", mnt / "store.db", tmp_path / "e.toml")

@@ -40,8 +40,10 @@ def show(
 
     Example: gamps show 3 --kind run --format json
     """
+    from gamps_cli import validate
     from gamps_cli.errors import NotFoundError
 
+    validate.ids("ID", [item_id])  # before the store: 99999999999999999999 is no row id
     store = globals_of(ctx).store()
     kinds = [kind] if kind else list(Kind)
     found = {k.value: d for k in kinds if (d := describe(store, k.value, item_id)) is not None}
@@ -72,7 +74,7 @@ def describe(store, kind: str, item_id: int) -> dict[str, Any] | None:
     from gamps_cli.store import DatasetRow, ModelRow, RunRow
 
     table = {"dataset": DatasetRow, "model": ModelRow, "run": RunRow}[kind]
-    with store.session() as s:
+    with store.reading() as s:
         row = s.get(table, item_id)
     if row is None:
         return None

@@ -152,8 +152,11 @@ def train(
                              overrides={"min_ess_ratio": min_ess_ratio, "baseline": baseline, "policy_lr": policy_lr, "q": q})
     store = g.store()
     jobs, done = plan(store, specs, resume=resume, force=force)
-    if done:
-        err.print(f"{len(done)} run(s) already done, skipped (--force redoes them)", highlight=False)
+    held = [o for o in done if o.status == "running"]  # leased by another live process
+    if len(done) > len(held):
+        err.print(f"{len(done) - len(held)} run(s) already done, skipped (--force redoes them)", highlight=False)
+    if held:
+        err.print(f"{len(held)} run(s) being run by another process, left alone: {held[0].reason}", highlight=False)
     total = sum(j.spec.cfg.iterations + 1 - j.start_k for j in jobs)
     with train_progress(exp.name, jobs, total) as show:
         outcomes = execute(store, jobs, workers=workers, on_iteration=show.iteration, on_done=show.done)

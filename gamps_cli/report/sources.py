@@ -217,7 +217,7 @@ def _iteration_records(store, run_ids: list[int], *, with_details: bool) -> pd.D
 
     rows: list[dict[str, Any]] = []
     chunk = 500
-    with store.session() as s:
+    with store.reading() as s:
         for start in range(0, len(run_ids), chunk):
             q = (sa.select(IterationRow).where(IterationRow.run_id.in_(run_ids[start:start + chunk]))
                  .order_by(IterationRow.run_id, IterationRow.k))
