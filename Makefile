@@ -44,9 +44,9 @@ RES := $(GAMPS) --home gamps-results/reproduce
 reproduce: $(STAMP)  ## every experiment the paper's claims need (resumable: rerun after a stop), then `gamps check checks/paper-claims.toml`
 	for e in table1 table1-exact; do $(RES) collect --experiment $$e && $(RES) fit-model --experiment $$e && $(RES) evaluate-gradient --experiment $$e || exit 1; done
 	$(RES) collect --experiment figure1
-	for e in figure2 figure2-baselines figure2-exact theorem31 figure3-minigolf figure3-minigolf-baselines figure3-minigolf-ess figure3-minigolf-30; do \
+	for e in figure2 figure2-baselines figure2-exact theorem31 figure3-minigolf figure3-minigolf-baselines figure3-minigolf-ess figure3-minigolf-30 figure3-swimmer; do \
 	  $(RES) train --experiment $$e --workers 2 || $(RES) train --experiment $$e --workers 2 --resume || exit 1; done
-	for e in figure2 figure2-baselines figure2-exact figure3-minigolf figure3-minigolf-baselines figure3-minigolf-ess figure3-minigolf-30; do \
+	for e in figure2 figure2-baselines figure2-exact figure3-minigolf figure3-minigolf-baselines figure3-minigolf-ess figure3-minigolf-30 figure3-swimmer; do \
 	  $(RES) report curves --experiment $$e --out figures || exit 1; done
 	$(RES) report weights --n 1000 --out figures
 	$(RES) check checks/paper-claims.toml --format markdown > gamps-results/reproduce/claims.md; \

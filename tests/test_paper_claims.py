@@ -19,7 +19,8 @@ from gamps_cli.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 CLAIMS = ROOT / "checks" / "paper-claims.toml"
-SHRINK = {"runs": 2, "iterations": 1, "eval_episodes": 50, "rollouts": 2}
+SHRINK = {"runs": 2, "iterations": 1, "eval_episodes": 50, "rollouts": 2, "model_epochs": 3}
+SWIMMER = {"n_trajectories": 5, "rollout_horizon": 3, "eval_episodes": 2}
 
 
 def _toml_value(v) -> str:
@@ -40,6 +41,8 @@ def tiny_experiments(names: set[str]) -> str:
             table["n_trajectories"] = table["n_validation"] = 100
         if name == "theorem31":
             table["n_trajectories"] = 100
+        if table["env"] == "swimmer":
+            table.update(SWIMMER)
         out.append(f"[{name}]\n" + "\n".join(f"{k} = {_toml_value(v)}" for k, v in table.items()))
     return "\n\n".join(out) + "\n"
 
@@ -81,9 +84,9 @@ def test_every_claim_gets_a_verdict(store):
 
 
 def test_claims_file_names_every_spec_claim():
-    """SPEC §6 claims 1-4 and 6 (5 is Swimmer, not in the code yet) each have expectations."""
+    """SPEC §6 claims 1-6 each have expectations."""
     ids = [e.id for e in load_check_file(CLAIMS).expectations]
-    for prefix in ("table1-", "figure1-", "figure2-", "figure3-minigolf-", "bounds-"):
+    for prefix in ("table1-", "figure1-", "figure2-", "figure3-minigolf-", "figure3-swimmer-", "bounds-"):
         assert any(i.startswith(prefix) for i in ids), prefix
     for n in (10, 50, 100, 1000):
         assert f"figure2-best-n{n}" in ids and f"figure2-on-top-n{n}" in ids
