@@ -357,3 +357,23 @@ def test_a_killed_worker_interrupts_its_run_and_the_others_go_on(tmp_path, refer
     execute(store, jobs)
     got = frame(store)
     pd.testing.assert_frame_equal(got[got["seed"] < 2].reset_index(drop=True), reference)
+
+
+def test_ls_shows_a_run_no_live_process_holds_as_interrupted(tmp_path):
+    """A run left `running` by a process that could not write its end (killed, or a full
+    database disk) is listed as interrupted, naming its gone owner, not as a phantom run."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from gamps_cli.cli import app
+    from gamps_cli.store import Store
+
+    store = Store.open(f"sqlite:///{tmp_path / 'g.db'}", tmp_path)
+    run = store.add_run(algo="gamps", env_id="gamps/TwoAreasGridworld-v1", dataset_id=None, seed=0, config={},
+                        config_hash="h", experiment=None)
+    assert store.get_run(run.id).status == "running"
+    r = CliRunner().invoke(app, ["--home", str(tmp_path), "--db", f"sqlite:///{tmp_path / 'g.db'}", "ls", "runs",
+                                 "--format", "json"])
+    (row,) = json.loads(r.stdout)
+    assert row["status"] == "interrupted" and "--resume" in row["reason"]

@@ -18,6 +18,15 @@ class What(str, Enum):
     experiments = "experiments"
 
 
+def _status(store, run) -> dict:
+    """A run's status as it stands: a `running` run that no live process holds (its owner
+    was killed, or could not write its end, e.g. on a full disk) is shown interrupted."""
+    if run.status == "running" and store.lease_holder(run) is None:
+        owner = f" (host {run.lease_host}, pid {run.lease_pid})" if run.lease_pid is not None else ""
+        return {"status": "interrupted", "reason": f"its process{owner} is gone: `gamps train ... --resume` continues it"}
+    return {"status": run.status, "reason": run.reason}
+
+
 @handle_errors
 def ls(
     ctx: typer.Context,
@@ -49,7 +58,7 @@ def ls(
                  "fit_loss": r.fit_loss, "path": r.path, "created_at": str(r.created_at)} for r in store.models()]
     elif what is What.runs:
         rows = [{"id": r.id, "algo": r.algo, "env": r.env_id, "n_trajectories": r.config.get("n_trajectories"),
-                 "iterations": r.config.get("iterations"), "seed": r.seed, "status": r.status, "reason": r.reason,
+                 "iterations": r.config.get("iterations"), "seed": r.seed, **_status(store, r),
                  "iterations_done": r.iterations_done, "experiment": r.experiment, "code_version": r.code_version,
                  "created_at": str(r.created_at)} for r in store.runs()]
     else:
