@@ -71,3 +71,24 @@ def test_swimmer_training_records_every_field(loc):
     assert {"time_fit", "time_q", "time_evaluate"} <= set(df.columns)
     # every algorithm meets the same evaluation noise at k = 0 (common random numbers)
     assert df[df["k"] == 0]["return"].nunique() == 1
+
+
+def test_same_seed_same_swimmer_run():
+    """Two runs of one (config, seed) on one dataset give identical records (fits, Monte
+    Carlo Q and evaluations all seeded per (run, iteration))."""
+    import torch
+
+    from gamps_cli.domains import data_rng, get_domain
+    from gamps_cli.train import make_config, run_loop
+
+    d = get_domain("swimmer")
+    batch = d.collect(d.behaviour_policy(0), 3, data_rng(5, "train"))
+    again = d.collect(d.behaviour_policy(0), 3, data_rng(5, "train"))
+    assert torch.equal(batch.obs_NT, again.obs_NT) and torch.equal(batch.act_NT, again.act_NT)
+    cfg = make_config("gamps", "swimmer", 3, 2, rollouts=2, rollout_horizon=3, eval_episodes=2, model_epochs=3)
+    runs = []
+    for _ in range(2):
+        recs = []
+        run_loop(cfg, batch, 5, lambda rec, st: recs.append((rec.k, rec.ret, rec.grad_norm, rec.fit_loss, rec.ess)))
+        runs.append(recs)
+    assert runs[0] == runs[1] and len(runs[0]) == 3
