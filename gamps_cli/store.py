@@ -43,20 +43,20 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Iterator, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Iterator, TypeVar
 
-import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
 import sqlalchemy as sa
-import torch
 from sqlalchemy import JSON, ForeignKey, String, event
 from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 import gamps_cli
-from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import CorruptArtifactError, GampsError, NotFoundError, SchemaError
+
+if TYPE_CHECKING:  # torch, pandas and pyarrow are imported where used: `gamps ls` needs none of them
+    import pandas as pd
+
+    from gamps_cli.data import TrajectoryBatch
 
 SCHEMA_VERSION = 4
 """Version of the tables; older stores are upgraded in place by :data:`MIGRATIONS`."""
@@ -731,12 +731,17 @@ class Store:
 
     @staticmethod
     def dataset_bytes(batch: TrajectoryBatch) -> bytes:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
         buf = io.BytesIO()
         pq.write_table(pa.Table.from_pandas(batch.to_frame(), preserve_index=False), buf)
         return buf.getvalue()
 
     @staticmethod
     def model_bytes(state: dict[str, Any]) -> bytes:
+        import torch
+
         buf = io.BytesIO()
         torch.save(state, buf)
         return buf.getvalue()
@@ -810,6 +815,11 @@ class Store:
 
     def load_dataset(self, row: DatasetRow | int) -> TrajectoryBatch:
         """The dataset's batch, after checking its file's sha256."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from gamps_cli.data import TrajectoryBatch
+
         if isinstance(row, int):
             row = self.get_dataset(row)
         data = self._checked_bytes(row.path, row.sha256, f"dataset {row.id}")
@@ -882,6 +892,8 @@ class Store:
         return row
 
     def load_model_state(self, row: ModelRow) -> dict[str, Any]:
+        import torch
+
         data = self._checked_bytes(row.path, row.sha256, f"model {row.id}")
         try:
             return torch.load(io.BytesIO(data), weights_only=True)
@@ -928,6 +940,8 @@ class Store:
 
     def evaluations_frame(self) -> pd.DataFrame:
         """One row per evaluation, joined with its model and dataset."""
+        import pandas as pd
+
         q = (
             sa.select(EvaluationRow, ModelRow, DatasetRow)
             .join(ModelRow, EvaluationRow.model_id == ModelRow.id)
@@ -1078,6 +1092,8 @@ class Store:
 
     def iterations_frame(self, run_ids: list[int] | None = None) -> pd.DataFrame:
         """One row per recorded iteration, with its run's algo, env, size, seed, status."""
+        import pandas as pd
+
         q = sa.select(IterationRow, RunRow).join(RunRow, IterationRow.run_id == RunRow.id).order_by(IterationRow.run_id, IterationRow.k)
         if run_ids is not None:
             q = q.where(IterationRow.run_id.in_(run_ids))

@@ -15,7 +15,7 @@ from gamps_cli.cli import ls as _ls
 from gamps_cli.cli import report as _report
 from gamps_cli.cli import show as _show
 from gamps_cli.cli import train as _train
-from gamps_cli.cli.common import Globals
+from gamps_cli.cli.common import Globals, torch_threads
 
 app = typer.Typer(
     name="gamps",
@@ -38,18 +38,13 @@ def _main(
 
 
 def _set_threads() -> None:
-    """One torch thread unless GAMPS_TORCH_THREADS says otherwise: the tensors here are
-    small, and on this class of machine a second intra-op thread makes every operation
-    about 100x slower (thread wake-ups), besides making results depend on the count."""
-    import os
+    """The torch thread count (`common.torch_threads`) now if torch is already loaded (an
+    embedding process); otherwise each computing command sets it before its first torch
+    work, so that `gamps --help` and `gamps ls` do not import torch."""
+    import sys
 
-    import torch
-
-    try:
-        n = int(os.environ.get("GAMPS_TORCH_THREADS", "1"))
-    except ValueError:
-        n = 1
-    torch.set_num_threads(max(1, n))
+    if "torch" in sys.modules:
+        torch_threads()
 
 
 app.command("collect")(_collect.collect)

@@ -6,18 +6,17 @@ from typing import Annotated, Optional
 
 import typer
 
-from gamps_cli import pipeline
-from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
-from gamps_cli.config import get_experiment
 from gamps_cli import validate
-from gamps_cli.domains import domain_names, get_domain
+from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress, torch_threads
+from gamps_cli.config import get_experiment
 from gamps_cli.errors import InvalidValueError
+from gamps_cli.names import DOMAIN_NAMES
 
 
 @handle_errors
 def collect(
     ctx: typer.Context,
-    env: Annotated[Optional[str], typer.Argument(help=f"Env: {', '.join(domain_names())} (or its Gymnasium id). Default: the experiment's.")] = None,
+    env: Annotated[Optional[str], typer.Argument(help=f"Env: {', '.join(DOMAIN_NAMES)} (or its Gymnasium id). Default: the experiment's.")] = None,
     n: Annotated[Optional[int], typer.Option("--n", help="Training trajectories per dataset.")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="One dataset with this data seed.")] = None,
     seeds: Annotated[Optional[int], typer.Option("--seeds", help="K datasets with data seeds 0..K-1.")] = None,
@@ -35,6 +34,10 @@ def collect(
 
     Example: gamps collect gridworld --n 1000 --seeds 10
     """
+    torch_threads()
+    from gamps_cli import pipeline
+    from gamps_cli.domains import domain_names, get_domain
+
     g = globals_of(ctx)
     check_collect_options(n=n, seed=seed, seeds=seeds, validation=validation, policy_seed=policy_seed)
     exp = get_experiment(experiment, g.experiments) if experiment else None

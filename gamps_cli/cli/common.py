@@ -45,6 +45,21 @@ class Globals:
         return self._store
 
 
+def torch_threads() -> None:
+    """One torch thread unless GAMPS_TORCH_THREADS says otherwise: the tensors here are
+    small, and on this class of machine a second intra-op thread makes every operation
+    about 100x slower (thread wake-ups), besides making results depend on the count.
+    Imports torch: every command that computes calls it first, before its library imports;
+    `gamps --help` and `gamps ls` never do."""
+    import torch
+
+    try:
+        n = int(os.environ.get("GAMPS_TORCH_THREADS", "1"))
+    except ValueError:
+        n = 1
+    torch.set_num_threads(max(1, n))
+
+
 def globals_of(ctx: typer.Context) -> Globals:
     obj = ctx.find_root().obj
     if not isinstance(obj, Globals):

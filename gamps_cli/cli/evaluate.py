@@ -6,11 +6,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from gamps_cli import pipeline, validate
-from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
+from gamps_cli import validate
+from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress, torch_threads
 from gamps_cli.cli.fit import experiment_datasets
 from gamps_cli.config import get_experiment
-from gamps_cli.domains import get_domain as get_domain_of
 
 
 @handle_errors
@@ -37,6 +36,10 @@ def evaluate_gradient(
 
     Example: gamps evaluate-gradient
     """
+    torch_threads()
+    from gamps_cli import pipeline
+    from gamps_cli.domains import get_domain as get_domain_of
+
     g = globals_of(ctx)
     model_ids = validate.ids("model id", model_ids)
     settings = {}

@@ -6,11 +6,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from gamps_cli import pipeline, validate
-from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress
+from gamps_cli import validate
+from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress, torch_threads
 from gamps_cli.config import get_experiment
-from gamps_cli.domains import get_domain
-from gamps_cli.weighting import WEIGHTINGS
+from gamps_cli.names import WEIGHTINGS
 
 
 @handle_errors
@@ -34,6 +33,10 @@ def fit_model(
 
     Example: gamps fit-model --weighting ml
     """
+    torch_threads()
+    from gamps_cli import pipeline
+    from gamps_cli.domains import get_domain
+
     g = globals_of(ctx)
     dataset_ids = validate.ids("dataset id", dataset_ids)
     if weighting is not None:
@@ -64,6 +67,8 @@ def fit_model(
 
 
 def experiment_datasets(store, exp):
+    from gamps_cli.domains import get_domain
+
     domain = get_domain(exp.env)
     rows = [store.find_dataset(domain.env_id, exp.n_trajectories, s, "train", exp.policy_seed) for s in range(exp.runs)]
     missing = [s for s, r in zip(range(exp.runs), rows) if r is None]

@@ -10,11 +10,9 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from gamps_cli.cli.common import err, globals_of, handle_errors, out, to_strict_json
+from gamps_cli.cli.common import err, globals_of, handle_errors, out, to_strict_json, torch_threads
 from gamps_cli.config import get_experiment
-from gamps_cli.domains import get_domain
 from gamps_cli.errors import NotFoundError
-from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame, table1_wide
 
 app = typer.Typer(help="Tables and figures from the results database.", no_args_is_help=True)
 
@@ -43,7 +41,9 @@ def table1(
 
     Example: gamps report table1 --format markdown
     """
+    from gamps_cli.domains import get_domain
     from gamps_cli.report.sources import evaluations_frame
+    from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame, table1_wide
 
     g = globals_of(ctx)
     exp = get_experiment(experiment, g.experiments) if experiment else None
@@ -410,6 +410,7 @@ def weights_cmd(
 
     Example: gamps report weights --n 1000 --out figures
     """
+    torch_threads()
     from pathlib import Path
 
     from gamps_cli.cli.common import out as console

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 import typer
 
 from gamps_cli import validate
-from gamps_cli.cli.common import Format, emit_rows, err, globals_of, handle_errors
+from gamps_cli.cli.common import Format, emit_rows, err, globals_of, handle_errors, torch_threads
 from gamps_cli.config import get_experiment
 
 
@@ -128,6 +128,7 @@ def train(
 
     Example: gamps train --algo gamps --seeds 20
     """
+    torch_threads()
     from gamps_cli.runner import execute, plan
 
     g = globals_of(ctx)
