@@ -82,3 +82,18 @@ def test_static_names_equal_the_registries():
 
     assert DOMAIN_NAMES == tuple(domain_names())
     assert WEIGHTINGS == REGISTERED
+
+
+def test_a_report_that_loads_torch_runs_it_with_one_thread(tmp_path):
+    """Commands that do not set the thread count themselves (reports, check) still run
+    torch with one thread if they load it (OMP_NUM_THREADS, set before torch loads)."""
+    code, got, text = probe(["collect", "gridworld", "--n", "20", "--seed", "0"], tmp_path)
+    assert code == 0, text
+    code, got, text = probe(["report", "weights", "--n", "20", "--out", str(tmp_path / "figs")], tmp_path)
+    assert code == 0, text
+    code, got, text = probe(["show", "1", "--kind", "dataset"], tmp_path)
+    assert code == 0, text
+    if "torch" in got["modules"]:
+        assert got["threads"] == 1
+    code, got, text = probe(["report", "curves", "--out", str(tmp_path / "figs")], tmp_path)  # no runs: an error
+    assert code == 2 and "torch" in got["modules"] and got["threads"] == 1, text  # loaded for the env lookup

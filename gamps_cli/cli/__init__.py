@@ -40,11 +40,16 @@ def _main(
 def _set_threads() -> None:
     """The torch thread count (`common.torch_threads`) now if torch is already loaded (an
     embedding process); otherwise each computing command sets it before its first torch
-    work, so that `gamps --help` and `gamps ls` do not import torch."""
+    work, so that `gamps --help` and `gamps ls` do not import torch. Any other command
+    that happens to load torch (a report reading a model, `check` computing weights) gets
+    the same count through OMP_NUM_THREADS, which torch reads when it is first imported."""
+    import os
     import sys
 
     if "torch" in sys.modules:
         torch_threads()
+    else:
+        os.environ.setdefault("OMP_NUM_THREADS", os.environ.get("GAMPS_TORCH_THREADS", "1"))
 
 
 app.command("collect")(_collect.collect)
