@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--swimmer", action=argparse.BooleanOptionalAction, default=None,
                     help="one swimmer GAMPS iteration at N = 100 (~20 s with data collection; default: on, off with --quick)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)  # as the CLI does (see gamps_cli.cli._set_threads)
+    torch.set_num_threads(1)  # as the CLI does (see gamps_cli.cli.common.torch_threads)
     results: dict[str, Any] = {
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         "code_version": code_version(), "packages": package_versions(), "targets": TARGETS,

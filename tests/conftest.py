@@ -2,6 +2,6 @@
 
 import torch
 
-# As the CLI does (gamps_cli.cli._set_threads): one intra-op thread. The tensors are small
+# As the CLI does (gamps_cli.cli.common.torch_threads): one intra-op thread. The tensors are small
 # and a second thread slows every operation down by orders of magnitude on 2-core VMs.
 torch.set_num_threads(1)
