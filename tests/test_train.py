@@ -41,13 +41,7 @@ METRICS = ["return", "grad_norm", "ess", "fit_loss"]
 
 
 # =========================================================================== helpers
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread, as the runner uses (faster on 2 cores, and reproducible)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from processes import one_torch_thread  # noqa: E402,F401  (autouse: one torch thread, as the runner uses)
 
 
 def softened(policy: TabularSoftmaxPolicy) -> TabularSoftmaxPolicy:
