@@ -36,3 +36,15 @@ class ConfigError(GampsError):
 
 class MismatchError(GampsError):
     """An artifact of another kind than asked (e.g. a dataset of another env)."""
+
+
+class DuplicateError(GampsError):
+    """A row whose identity (e.g. a run's config and seed) the store already holds."""
+
+
+class LeaseLostError(GampsError):
+    """A run that another process took over while this one was running it."""
+
+
+class StoreBusyError(GampsError):
+    """The database stayed locked through every retry."""

@@ -190,7 +190,7 @@ def test_a_locked_database_is_retried_with_backoff(tmp_path):
 
 
 def test_a_database_locked_through_every_retry_is_a_clean_error(tmp_path, monkeypatch):
-    monkeypatch.setattr(store_mod, "LOCK_RETRIES", 2)
+    monkeypatch.setattr(store_mod.core, "LOCK_RETRIES", 2)
     store = open_store(tmp_path, busy_timeout=0.02)
     holder = hold_write_lock(tmp_path / "gamps.db", 1.5)
     try:

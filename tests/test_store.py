@@ -258,7 +258,7 @@ def test_failed_parquet_write_leaves_neither_row_nor_file(tmp_path, monkeypatch)
         path.write_bytes(data[: len(data) // 2])  # worst case: a partial file in place
         raise OSError("No space left on device")
 
-    monkeypatch.setattr(store_mod, "atomic_write_bytes", half_write_then_fail)
+    monkeypatch.setattr(store_mod.artifacts, "atomic_write_bytes", half_write_then_fail)
     with pytest.raises(OSError, match="No space"):
         add_grid(store, gridworld_batch(30))
     assert store.datasets(role=None) == []
@@ -277,7 +277,7 @@ def test_failed_rename_leaves_no_temporary_file(tmp_path, monkeypatch):
     def no_rename(src, dst):
         raise OSError("rename failed")
 
-    monkeypatch.setattr(store_mod.os, "replace", no_rename)
+    monkeypatch.setattr(store_mod.artifacts.os, "replace", no_rename)
     with pytest.raises(OSError, match="rename failed"):
         add_grid(store, gridworld_batch(30))
     monkeypatch.undo()
@@ -294,7 +294,7 @@ def test_failed_model_write_leaves_neither_row_nor_file(tmp_path, monkeypatch):
         path.write_bytes(b"partial")
         raise OSError("disk full")
 
-    monkeypatch.setattr(store_mod, "atomic_write_bytes", fail)
+    monkeypatch.setattr(store_mod.artifacts, "atomic_write_bytes", fail)
     with pytest.raises(OSError):
         store.add_model(dataset=ds, kind="effect", weighting="ml", q=2.0, state={"W": torch.zeros(4, 5)},
                         fit_loss=0.0, fit_iterations=1)

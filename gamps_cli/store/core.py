@@ -1,72 +1,42 @@
-"""The results store: a database through SQLAlchemy 2 and the artifact files beside it.
-
-- Database: ``sqlite:///<home>/gamps.db`` unless another SQLAlchemy URL is given; tables
-  ``datasets``, ``models``, ``evaluations``, ``runs``, ``iterations`` and ``gamps_meta``
-  (the schema version). Every row carries its config (JSON), seed, code version,
-  package versions and creation time.
-- Artifacts under ``<home>``: datasets as Parquet (``datasets/``), fitted models as
-  torch files (``models/``), checkpoints (``checkpoints/``). Each is written to a
-  temporary file and renamed into place (never half-written); its sha256 is kept in the
-  database and checked when the file is read back.
-- Identity: the database holds at most one dataset per (env, N, seed, role, policy
-  seed, training set), one model per (dataset, fit key), one evaluation per model and
-  one run per (config, seed): unique indexes (NULLs folded by ``coalesce``, since SQL
-  treats NULLs as distinct), and ``get_or_add_*`` insert or return the row another
-  process inserted first.
-- Concurrency: many processes may write at once. SQLite runs in WAL mode with a busy
-  timeout; every write transaction takes the write lock when it begins (``BEGIN
-  IMMEDIATE``: it never has to upgrade a read lock, which SQLite refuses under
-  contention) and is retried with exponential backoff while the database is locked.
-  Schema creation and each migration step run under that lock and re-check the version
-  inside it, so two processes opening one store never both create or migrate it.
-- Runs under way hold a lease (owner host and pid, heartbeat time): iterations and the
-  final status are written only by the lease holder; :meth:`Store.lease_holder` tells
-  whether another live process holds a run.
-"""
+"""The :class:`Store`: transactions with retries, insert-or-get by the database's
+identity indexes, run leases, and the queries the commands use (see :mod:`gamps_cli.store`)."""
 
 from __future__ import annotations
 
-import datetime as dt
 import functools
 import hashlib
 import io
-import json
 import os
 import platform
 import random
 import sqlite3
-import subprocess
-import tempfile
 import time
-from collections import defaultdict
 from contextlib import contextmanager
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, TypeVar
 
 import sqlalchemy as sa
-from sqlalchemy import JSON, ForeignKey, String, event
+from sqlalchemy import event
 from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
-from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+from sqlalchemy.orm import Session, sessionmaker
 
 import gamps_cli
-from gamps_cli.errors import CorruptArtifactError, GampsError, NotFoundError, SchemaError
+from gamps_cli.errors import (CorruptArtifactError, DuplicateError, LeaseLostError, NotFoundError, SchemaError,
+                              StoreBusyError)
+from gamps_cli.store import artifacts
+from gamps_cli.store.artifacts import sha256_of
+from gamps_cli.store.dialects import BUSY_TIMEOUT, is_lock_error, sqlite_begin, sqlite_connect
+from gamps_cli.store.schema import (COLUMNS_SINCE, MIGRATIONS, REPEATABLE_MIGRATIONS, SCHEMA_SINCE, SCHEMA_VERSION, Base,
+                                    DatasetRow, EvaluationRow, IterationRow, Meta, ModelRow, RunRow, fit_key, utcnow)
 
 if TYPE_CHECKING:  # torch, pandas and pyarrow are imported where used: `gamps ls` needs none of them
     import pandas as pd
 
     from gamps_cli.data import TrajectoryBatch
 
-SCHEMA_VERSION = 4
-"""Version of the tables; older stores are upgraded in place by :data:`MIGRATIONS`."""
-SCHEMA_SINCE = "0.1.0"
-"""The first gamps release that reads and writes schema :data:`SCHEMA_VERSION` (recorded in
-every store, so that an older gamps can name the release to install). Bump it with the schema."""
 DEFAULT_HOME = "gamps-results"
 DB_FILENAME = "gamps.db"
-BUSY_TIMEOUT = 10.0
-"""Seconds SQLite waits for a lock before a statement fails with ``database is locked``."""
 LOCK_RETRIES = 8
 """Retries of a transaction that failed on a locked database (backoff 0.05 s, doubling to 2 s)."""
 LEASE_SECONDS = 60.0
@@ -75,280 +45,8 @@ LEASE_SECONDS = 60.0
 T = TypeVar("T")
 
 
-class DuplicateError(GampsError):
-    """A row whose identity (e.g. a run's config and seed) the store already holds."""
-
-
-class LeaseLostError(GampsError):
-    """A run that another process took over while this one was running it."""
-
-
-class StoreBusyError(GampsError):
-    """The database stayed locked through every retry."""
-
-
 class _NotHeld(Exception):
     """Inside a transaction: the run is not leased to this process (rolls it back)."""
-
-
-def utcnow() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc).replace(tzinfo=None)
-
-
-@functools.cache
-def code_version() -> str:
-    """``git describe`` of the checkout the code runs from (``-dirty`` if modified), else
-    the package version."""
-    root = Path(gamps_cli.__file__).resolve().parents[1]
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=12"],
-            capture_output=True, text=True, timeout=5, check=True,
-        )
-        return f"{gamps_cli.__version__}+{out.stdout.strip()}"
-    except (OSError, subprocess.SubprocessError):
-        return gamps_cli.__version__
-
-
-@functools.cache
-def package_versions() -> dict[str, str]:
-    pkgs = ("torch", "numpy", "gymnasium", "mujoco", "pandas", "pyarrow", "sqlalchemy", "scipy")
-    out = {"python": platform.python_version()}
-    for p in pkgs:
-        try:
-            out[p] = metadata.version(p)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
-
-
-class Base(DeclarativeBase):
-    type_annotation_map = {dict[str, Any]: JSON}
-
-
-class Provenance:
-    """Columns every result row carries."""
-
-    config: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    seed: Mapped[int | None]
-    code_version: Mapped[str] = mapped_column(String(80), default=code_version)
-    package_versions: Mapped[dict[str, Any]] = mapped_column(default=package_versions)
-    host: Mapped[str | None] = mapped_column(String(255), default=platform.node)  # schema 3
-    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-
-
-class Meta(Base):
-    __tablename__ = "gamps_meta"
-    key: Mapped[str] = mapped_column(String(64), primary_key=True)
-    value: Mapped[str] = mapped_column(String(256))
-
-
-class DatasetRow(Provenance, Base):
-    __tablename__ = "datasets"
-    # A validation set belongs to one training set (train_id); training sets have none.
-    # (This constraint does not hold for training sets, whose train_id is NULL: the
-    # identity is the index uq_datasets_identity below, schema 4.)
-    __table_args__ = (sa.UniqueConstraint("env_id", "n_trajectories", "seed", "role", "policy_seed", "train_id"),)
-    id: Mapped[int] = mapped_column(primary_key=True)
-    env_id: Mapped[str] = mapped_column(String(80), index=True)
-    role: Mapped[str] = mapped_column(String(16))  # train | validation
-    n_trajectories: Mapped[int]
-    n_transitions: Mapped[int] = mapped_column(default=0)
-    policy_seed: Mapped[int]
-    train_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id"))  # validation -> its training set
-    path: Mapped[str] = mapped_column(String(512), default="")
-    sha256: Mapped[str] = mapped_column(String(64), default="")
-
-
-class ModelRow(Provenance, Base):
-    __tablename__ = "models"
-    id: Mapped[int] = mapped_column(primary_key=True)
-    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id"), index=True)
-    env_id: Mapped[str] = mapped_column(String(80))
-    kind: Mapped[str] = mapped_column(String(40))
-    weighting: Mapped[str] = mapped_column(String(16))
-    q: Mapped[float]
-    fit_loss: Mapped[float]
-    fit_iterations: Mapped[int]
-    path: Mapped[str] = mapped_column(String(512), default="")
-    sha256: Mapped[str] = mapped_column(String(64), default="")
-    fit_key: Mapped[str] = mapped_column(String(64), server_default="")  # schema 4: see fit_key()
-
-
-class EvaluationRow(Provenance, Base):
-    __tablename__ = "evaluations"
-    id: Mapped[int] = mapped_column(primary_key=True)
-    model_id: Mapped[int] = mapped_column(ForeignKey("models.id"), index=True)
-    validation_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id"))
-    metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
-
-
-class RunRow(Provenance, Base):
-    __tablename__ = "runs"
-    id: Mapped[int] = mapped_column(primary_key=True)
-    algo: Mapped[str] = mapped_column(String(16))
-    env_id: Mapped[str] = mapped_column(String(80))
-    dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id"))
-    config_hash: Mapped[str] = mapped_column(String(64), index=True)
-    experiment: Mapped[str | None] = mapped_column(String(80))
-    status: Mapped[str] = mapped_column(String(16), default="running")  # running|finished|failed|interrupted
-    reason: Mapped[str | None] = mapped_column(String(1024))
-    iterations_done: Mapped[int] = mapped_column(default=0)
-    checkpoint: Mapped[bytes | None] = mapped_column(sa.LargeBinary)  # torch.save of the loop state, written with its iteration
-    finished_at: Mapped[dt.datetime | None]
-    # schema 4: the lease of a running run (NULL when no process runs it)
-    lease_host: Mapped[str | None] = mapped_column(String(255))
-    lease_pid: Mapped[int | None]
-    heartbeat_at: Mapped[dt.datetime | None]
-
-
-class IterationRow(Base):
-    __tablename__ = "iterations"
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
-    k: Mapped[int] = mapped_column(primary_key=True)
-    ret: Mapped[float | None]
-    grad_norm: Mapped[float | None]
-    ess: Mapped[float | None]
-    fit_loss: Mapped[float | None]
-    times: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON, default=dict)  # schema 2: further per-iteration metrics (bounds, ...)
-    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-
-
-# Schema 4: the identity of each kind of row. Nullable columns are folded by coalesce (ids
-# and seeds are >= 0, so 0 / -1 never stand for a real value): a plain UNIQUE treats
-# NULLs as distinct, and would let any number of training sets (train_id NULL) repeat.
-IDENTITY_INDEXES = (
-    sa.Index("uq_datasets_identity", DatasetRow.env_id, DatasetRow.n_trajectories, sa.func.coalesce(DatasetRow.seed, -1),
-             DatasetRow.role, DatasetRow.policy_seed, sa.func.coalesce(DatasetRow.train_id, 0), unique=True),
-    sa.Index("uq_models_identity", ModelRow.dataset_id, ModelRow.fit_key, unique=True),
-    sa.Index("uq_evaluations_model", EvaluationRow.model_id, unique=True),
-    sa.Index("uq_runs_identity", RunRow.config_hash, sa.func.coalesce(RunRow.seed, -1), unique=True),
-)
-
-
-def fit_key(weighting: str, q: float, fit_settings: dict[str, Any] | None) -> str:
-    """The identity of a model among its dataset's: weighting, q (not for ML, whose weights
-    do not depend on it) and the model-fit settings (sha256 of their canonical JSON).
-    Migration 3 -> 4 computes it for older rows: changing it needs a new migration."""
-    key = {"weighting": weighting, "q": None if weighting == "ml" else float(q), "fit": fit_settings or {}}
-    return hashlib.sha256(to_json(key).encode()).hexdigest()
-
-
-def _migrate_1_to_2(conn) -> None:
-    """Schema 2 adds ``iterations.metrics`` (JSON, per-iteration metrics such as the
-    Theorem 3.1 bound terms along a run)."""
-    conn.execute(sa.text("ALTER TABLE iterations ADD COLUMN metrics JSON"))
-
-
-def _migrate_2_to_3(conn) -> None:
-    """Schema 3 records the host that made every result row (``host``; NULL on older rows)."""
-    for table in ("datasets", "models", "evaluations", "runs"):
-        conn.execute(sa.text(f"ALTER TABLE {table} ADD COLUMN host VARCHAR(255)"))
-
-
-# Keys of a schema-3 model config that are not model-fit settings (the rest are).
-_MODEL_CONFIG_NOT_SETTINGS = ("weighting", "q", "policy", "policy_seed", "optimiser", "converged")
-
-
-def _migrate_3_to_4(conn) -> None:
-    """Schema 4: identity constraints and run leases.
-
-    - Adds ``models.fit_key`` (computed from each model's weighting, q and config),
-      ``runs.lease_host``, ``runs.lease_pid`` and ``runs.heartbeat_at`` (NULL: no
-      process holds an older run).
-    - Merges the duplicates that concurrent processes of schema <= 3 could make (their
-      data are a function of their identity, so the copies are equal): per dataset
-      identity the oldest row is kept and the models, runs, evaluations and validation
-      sets of the others are pointed at it; then per model identity the oldest model
-      (evaluations re-pointed), per model the latest evaluation (an evaluation replaces
-      the earlier one), per (config, seed) the most advanced run (finished, then failed,
-      then most iterations, then the latest) with its iterations. The files of removed
-      rows stay on disk, unreferenced; ``gamps_meta.migration_4_merged`` counts them.
-    - Creates the unique indexes :data:`IDENTITY_INDEXES`.
-
-    Safe to rerun on a store whose columns or indexes it already added.
-    """
-    present = {t: {c["name"] for c in sa.inspect(conn).get_columns(t)} for t in ("models", "runs")}
-    for table, column, type_ in (("models", "fit_key", String(64)), ("runs", "lease_host", String(255)),
-                                 ("runs", "lease_pid", sa.Integer()), ("runs", "heartbeat_at", sa.DateTime())):
-        if column not in present[table]:
-            ddl = type_.compile(dialect=conn.dialect) + (" NOT NULL DEFAULT ''" if column == "fit_key" else "")
-            conn.execute(sa.text(f"ALTER TABLE {table} ADD COLUMN {column} {ddl}"))
-    insp = sa.inspect(conn)
-    ds, mo, ev, ru, it = (sa.table(n, *(sa.column(c["name"]) for c in insp.get_columns(n)))
-                          for n in ("datasets", "models", "evaluations", "runs", "iterations"))
-    merged: dict[str, int] = defaultdict(int)
-
-    def drop(table, row_id: int, repoint) -> None:
-        for t, col, keep in repoint:
-            conn.execute(sa.update(t).where(t.c[col] == row_id).values({col: keep}))
-        if table is ru:
-            conn.execute(sa.delete(it).where(it.c.run_id == row_id))
-        conn.execute(sa.delete(table).where(table.c.id == row_id))
-        merged[table.name] += 1
-
-    def groups_of(rows, key) -> list[list[int]]:
-        out = defaultdict(list)
-        for r in rows:
-            out[key(r)].append(r.id)
-        return [ids for ids in out.values() if len(ids) > 1]
-
-    def merge_dataset(dup: int, keep: int) -> None:
-        # Its validation sets join the kept set's equal ones, or move over (the schema-1
-        # UNIQUE on (..., train_id) forbids two equal ones under one training set).
-        twins = {(r.env_id, r.n_trajectories, r.seed, r.role, r.policy_seed): r.id
-                 for r in conn.execute(sa.select(ds).where(ds.c.train_id == keep))}
-        for v in conn.execute(sa.select(ds).where(ds.c.train_id == dup)).all():
-            twin = twins.get((v.env_id, v.n_trajectories, v.seed, v.role, v.policy_seed))
-            if twin is None:
-                conn.execute(sa.update(ds).where(ds.c.id == v.id).values(train_id=keep))
-            else:
-                merge_dataset(v.id, twin)
-        drop(ds, dup, [(mo, "dataset_id", keep), (ru, "dataset_id", keep), (ev, "validation_id", keep)])
-
-    rows = conn.execute(sa.select(ds).where(ds.c.train_id.is_(None)).order_by(ds.c.id)).all()
-    for ids in groups_of(rows, lambda r: (r.env_id, r.n_trajectories, r.seed, r.role, r.policy_seed)):
-        for dup in ids[1:]:
-            merge_dataset(dup, ids[0])
-    for r in conn.execute(sa.select(mo.c.id, mo.c.weighting, mo.c.q, mo.c.config)).all():
-        config = r.config if isinstance(r.config, dict) else json.loads(r.config or "{}")
-        settings = {k: v for k, v in config.items() if k not in _MODEL_CONFIG_NOT_SETTINGS}
-        conn.execute(sa.update(mo).where(mo.c.id == r.id).values(fit_key=fit_key(r.weighting, r.q, settings)))
-    rows = conn.execute(sa.select(mo.c.id, mo.c.dataset_id, mo.c.fit_key).order_by(mo.c.id)).all()
-    for ids in groups_of(rows, lambda r: (r.dataset_id, r.fit_key)):
-        for dup in ids[1:]:
-            drop(mo, dup, [(ev, "model_id", ids[0])])
-    rows = conn.execute(sa.select(ev.c.id, ev.c.model_id).order_by(ev.c.id)).all()
-    for ids in groups_of(rows, lambda r: r.model_id):
-        for dup in ids[:-1]:  # the latest evaluation stays
-            drop(ev, dup, [])
-    rows = conn.execute(sa.select(ru.c.id, ru.c.config_hash, ru.c.seed, ru.c.status, ru.c.iterations_done)).all()
-    rank = {r.id: (r.status == "finished", r.status == "failed", r.iterations_done, r.id) for r in rows}
-    for ids in groups_of(rows, lambda r: (r.config_hash, r.seed)):
-        best = max(ids, key=rank.__getitem__)
-        for dup in ids:
-            if dup != best:
-                drop(ru, dup, [])
-    if merged:
-        meta = Meta.__table__
-        conn.execute(sa.delete(meta).where(meta.c.key == "migration_4_merged"))
-        conn.execute(sa.insert(meta).values(key="migration_4_merged", value=to_json(dict(merged))))
-    for index in IDENTITY_INDEXES:
-        conn.execute(sa.schema.CreateIndex(index, if_not_exists=True))
-
-
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4}
-"""``MIGRATIONS[v]`` upgrades a store of schema ``v`` to ``v + 1`` (named, versioned, each in
-one transaction under the write lock). gamps keeps its migrations in code rather than
-Alembic: each step is a few statements, SQLite's ALTER TABLE needs hand-written steps
-either way, and the store stays one dependency lighter."""
-
-COLUMNS_SINCE = {("iterations", "metrics"): 2, **{(t, "host"): 3 for t in ("datasets", "models", "evaluations", "runs")},
-                 ("models", "fit_key"): 4, ("runs", "lease_host"): 4, ("runs", "lease_pid"): 4, ("runs", "heartbeat_at"): 4}
-"""The schema version that added a column (the others exist since schema 1)."""
-REPEATABLE_MIGRATIONS = {3}
-"""Migrations that may be rerun on a store that already has some of what they add."""
 
 
 def fitted_with(model: ModelRow, fit_settings: dict[str, Any] | None) -> bool:
@@ -356,38 +54,6 @@ def fitted_with(model: ModelRow, fit_settings: dict[str, Any] | None) -> bool:
     ``model_fit`` was fitted exactly, as every model was before the setting existed)."""
     have = {"model_fit": "exact", **model.config}
     return all(have.get(k) == v for k, v in (fit_settings or {}).items())
-
-
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-@functools.cache
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> str:
-    """Write ``data`` to ``path`` through a temporary file and a rename; returns its sha256."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would (mkstemp makes it 0600)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return hashlib.sha256(data).hexdigest()
 
 
 def resolve_location(db: str | None = None, home: str | os.PathLike | None = None) -> tuple[str, Path]:
@@ -446,14 +112,8 @@ def _bounds_of(env_id: str):
         return None
 
 
+
 _jitter = random.Random()  # backoff jitter (not the global random stream)
-
-
-def _is_lock_error(e: Exception) -> bool:
-    """SQLite's busy/locked errors; PostgreSQL's serialization failure, deadlock and lock timeout."""
-    msg = str(getattr(e, "orig", e)).lower()
-    return ("database is locked" in msg or "database table is locked" in msg or "database is busy" in msg
-            or getattr(getattr(e, "orig", None), "pgcode", None) in ("40001", "40P01", "55P03"))
 
 
 class Store:
@@ -472,8 +132,8 @@ class Store:
         except (sa.exc.ArgumentError, ImportError, ValueError) as e:
             raise SchemaError(f"cannot open database URL {url!r}: {e}; give a SQLAlchemy URL such as sqlite:///gamps.db") from None
         if self.engine.dialect.name == "sqlite":
-            event.listen(self.engine, "connect", functools.partial(_sqlite_connect, busy_ms=int(busy_timeout * 1000)))
-            event.listen(self.engine, "begin", _sqlite_begin)
+            event.listen(self.engine, "connect", functools.partial(sqlite_connect, busy_ms=int(busy_timeout * 1000)))
+            event.listen(self.engine, "begin", sqlite_begin)
         self._writer = self.engine.execution_options(gamps_write=True)  # SQLite: BEGIN IMMEDIATE
         self._sessions = sessionmaker(self._writer, expire_on_commit=False)
         self._readers = sessionmaker(self.engine, expire_on_commit=False)
@@ -635,7 +295,7 @@ class Store:
             try:
                 return fn()
             except (OperationalError, sqlite3.OperationalError) as e:  # the driver's own, through raw_connection()
-                if not _is_lock_error(e):
+                if not is_lock_error(e):
                     raise
                 if attempt == LOCK_RETRIES:
                     msg = str(getattr(e, "orig", e)).splitlines()[0]
@@ -670,14 +330,7 @@ class Store:
         return self.home / rel
 
     def _checked_bytes(self, rel: str, sha: str, what: str) -> bytes:
-        path = self.artifact_path(rel)
-        try:
-            data = path.read_bytes()
-        except OSError:
-            raise CorruptArtifactError(f"{what} file {path} is missing: rerun the stage that made it (or restore the file)") from None
-        if hashlib.sha256(data).hexdigest() != sha:
-            raise CorruptArtifactError(f"{what} file {path} fails its sha256 check (modified or corrupt): delete it and rerun the stage that made it")
-        return data
+        return artifacts.checked_bytes(self.artifact_path(rel), sha, what)
 
     def _add_with_artifact(self, make_row: Callable[[], Any], data: bytes, path_of,
                            find: Callable[[], Any]) -> tuple[Any, bool]:
@@ -704,7 +357,7 @@ class Store:
             row.path = path_of(row)
             path = self.artifact_path(row.path)
             try:
-                row.sha256 = atomic_write_bytes(path, data)
+                row.sha256 = artifacts.atomic_write_bytes(path, data)
             except BaseException:
                 path.unlink(missing_ok=True)  # the id is ours until the rollback: so is the name
                 raise
@@ -725,26 +378,12 @@ class Store:
 
     def restore_artifact(self, row: DatasetRow | ModelRow, data: bytes) -> None:
         """Rewrite a missing or corrupt artifact file with regenerated bytes (and their sha256)."""
-        sha = atomic_write_bytes(self.artifact_path(row.path), data)
+        sha = artifacts.atomic_write_bytes(self.artifact_path(row.path), data)
         self._write(lambda s: s.execute(sa.update(type(row)).where(type(row).id == row.id).values(sha256=sha)))
         row.sha256 = sha
 
-    @staticmethod
-    def dataset_bytes(batch: TrajectoryBatch) -> bytes:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        buf = io.BytesIO()
-        pq.write_table(pa.Table.from_pandas(batch.to_frame(), preserve_index=False), buf)
-        return buf.getvalue()
-
-    @staticmethod
-    def model_bytes(state: dict[str, Any]) -> bytes:
-        import torch
-
-        buf = io.BytesIO()
-        torch.save(state, buf)
-        return buf.getvalue()
+    dataset_bytes = staticmethod(artifacts.dataset_bytes)
+    model_bytes = staticmethod(artifacts.model_bytes)
 
     # -- datasets -------------------------------------------------------------
     def find_dataset(self, env_id: str, n: int, seed: int, role: str, policy_seed: int,
@@ -1106,26 +745,3 @@ class Store:
                              **{f"time_{k}": v for k, v in (it.times or {}).items()}, **(it.metrics or {})})
         return pd.DataFrame(rows)
 
-
-def _sqlite_connect(dbapi_conn, _record, *, busy_ms: int) -> None:
-    # gamps emits BEGIN itself (_sqlite_begin): the driver's legacy mode would autocommit
-    # DDL and SELECTs, so that neither schema creation nor read-then-write were atomic.
-    dbapi_conn.isolation_level = None
-    cur = dbapi_conn.cursor()
-    cur.execute("PRAGMA foreign_keys=ON")
-    cur.execute(f"PRAGMA busy_timeout={busy_ms}")
-    # With WAL (set once the file is known to be a gamps store, Store._use_wal) a commit
-    # needs no fsync of the main file; a crash of the process never loses a committed
-    # transaction. None of these pragmas writes to the file.
-    cur.execute("PRAGMA synchronous=NORMAL")
-    cur.close()
-
-
-def _sqlite_begin(conn: sa.Connection) -> None:
-    # A write transaction takes the write lock when it begins, waiting (busy_timeout) for
-    # it: upgrading a read transaction to a write one fails at once under contention.
-    conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("gamps_write") else "BEGIN")
-
-
-def to_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, default=str)

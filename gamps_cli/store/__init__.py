@@ -1,0 +1,48 @@
+"""The results store: a database through SQLAlchemy 2 and the artifact files beside it.
+
+- Database: ``sqlite:///<home>/gamps.db`` unless another SQLAlchemy URL is given; tables
+  ``datasets``, ``models``, ``evaluations``, ``runs``, ``iterations`` and ``gamps_meta``
+  (the schema version). Every row carries its config (JSON), seed, code version,
+  package versions and creation time.
+- Artifacts under ``<home>``: datasets as Parquet (``datasets/``), fitted models as
+  torch files (``models/``), checkpoints (``checkpoints/``). Each is written to a
+  temporary file and renamed into place (never half-written); its sha256 is kept in the
+  database and checked when the file is read back.
+- Identity: the database holds at most one dataset per (env, N, seed, role, policy
+  seed, training set), one model per (dataset, fit key), one evaluation per model and
+  one run per (config, seed): unique indexes (NULLs folded by ``coalesce``, since SQL
+  treats NULLs as distinct), and ``get_or_add_*`` insert or return the row another
+  process inserted first.
+- Concurrency: many processes may write at once. SQLite runs in WAL mode with a busy
+  timeout; every write transaction takes the write lock when it begins (``BEGIN
+  IMMEDIATE``: it never has to upgrade a read lock, which SQLite refuses under
+  contention) and is retried with exponential backoff while the database is locked.
+  Schema creation and each migration step run under that lock and re-check the version
+  inside it, so two processes opening one store never both create or migrate it.
+- Runs under way hold a lease (owner host and pid, heartbeat time): iterations and the
+  final status are written only by the lease holder; :meth:`Store.lease_holder` tells
+  whether another live process holds a run.
+
+Modules: :mod:`~gamps_cli.store.schema` (tables, schema version, migrations),
+:mod:`~gamps_cli.store.artifacts` (atomic files, sha256, dataset and model bytes),
+:mod:`~gamps_cli.store.dialects` (what differs between SQLite and PostgreSQL) and
+:mod:`~gamps_cli.store.core` (the :class:`Store`: transactions, leases, queries). Every
+public name is re-exported here.
+"""
+
+from gamps_cli.errors import DuplicateError, LeaseLostError, StoreBusyError
+from gamps_cli.store.artifacts import atomic_write_bytes, checked_bytes, dataset_bytes, model_bytes, sha256_of
+from gamps_cli.store.core import (DB_FILENAME, DEFAULT_HOME, LEASE_SECONDS, LOCK_RETRIES, Lease, Store, fitted_with,
+                                  pid_alive, resolve_location, this_process)
+from gamps_cli.store.dialects import BUSY_TIMEOUT
+from gamps_cli.store.schema import (COLUMNS_SINCE, IDENTITY_INDEXES, MIGRATIONS, REPEATABLE_MIGRATIONS, SCHEMA_SINCE,
+                                    SCHEMA_VERSION, Base, DatasetRow, EvaluationRow, IterationRow, Meta, ModelRow,
+                                    Provenance, RunRow, code_version, fit_key, package_versions, to_json, utcnow)
+
+__all__ = [
+    "BUSY_TIMEOUT", "COLUMNS_SINCE", "DB_FILENAME", "DEFAULT_HOME", "IDENTITY_INDEXES", "LEASE_SECONDS", "LOCK_RETRIES",
+    "MIGRATIONS", "REPEATABLE_MIGRATIONS", "SCHEMA_SINCE", "SCHEMA_VERSION", "Base", "DatasetRow", "DuplicateError",
+    "EvaluationRow", "IterationRow", "Lease", "LeaseLostError", "Meta", "ModelRow", "Provenance", "RunRow", "Store",
+    "StoreBusyError", "atomic_write_bytes", "checked_bytes", "code_version", "dataset_bytes", "fit_key", "fitted_with",
+    "model_bytes", "package_versions", "pid_alive", "resolve_location", "sha256_of", "this_process", "to_json", "utcnow",
+]
