@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Debian's PostgreSQL server binaries (initdb, pg_ctl, postgres) for the PostgreSQL store
+# tests and the store bench (gamps_cli/pgserver.py starts a throw-away server from them;
+# no cluster of the package is used). Idempotent: does nothing when initdb exists. Quiet
+# on success; apt's output is shown, and the script exits non-zero, when the install fails.
+set -euo pipefail
+
+have_initdb() { compgen -G "/usr/lib/postgresql/*/bin/initdb" >/dev/null; }
+
+if have_initdb; then
+    exit 0
+fi
+
+sudo=""
+if [ "$(id -u)" -ne 0 ]; then
+    command -v sudo >/dev/null || { echo "install-postgres: not root and no sudo: install Debian's postgresql package by hand" >&2; exit 1; }
+    sudo="sudo"
+fi
+
+log="$(mktemp)"
+trap 'rm -f "$log"' EXIT
+export DEBIAN_FRONTEND=noninteractive
+if ! { $sudo apt-get update -q && $sudo apt-get install -y -q --no-install-recommends postgresql; } >"$log" 2>&1; then
+    cat "$log" >&2
+    echo "install-postgres: apt-get failed to install postgresql (output above)" >&2
+    exit 1
+fi
+if ! have_initdb; then
+    echo "install-postgres: apt-get succeeded but no /usr/lib/postgresql/*/bin/initdb exists" >&2
+    exit 1
+fi
+echo "install-postgres: $(ls -d /usr/lib/postgresql/*/bin | tail -1)/postgres installed"
