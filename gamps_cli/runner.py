@@ -18,6 +18,11 @@ Lifecycle:
 - SIGINT and SIGTERM stop the runs at the end of their current iteration (a second
   signal stops at once): the stored iterations stay, the runs are marked
   ``interrupted``, and :func:`execute` raises KeyboardInterrupt.
+- With the Dask executor (:mod:`gamps_cli.cluster`) this process stays the only
+  writer and holds the leases; a run is a chain of tasks of a few seconds' iterations
+  each. A worker that dies loses at most its current task, which Dask runs again
+  elsewhere (after too many deaths the run is interrupted, or failed if nothing of it is
+  stored); a first signal waits for the tasks under way, stores them, then stops.
 - Worker processes die with their parent, even when it is killed with SIGKILL (Linux:
   ``PR_SET_PDEATHSIG``; elsewhere a thread watching the parent pid). A worker that dies
   leaves its run ``interrupted`` (``failed`` if it had stored nothing), and a new worker
@@ -269,15 +274,23 @@ class _WriteFailed(Exception):
 
 
 def execute(
-    store: Store, jobs: list[Job], *, workers: int = 1, on_iteration: Callable[[int, IterationRecord], None] | None = None,
-    on_done: Callable[[int, str], None] | None = None,
+    store: Store, jobs: list[Job], *, workers: int | None = 1,
+    on_iteration: Callable[[int, IterationRecord], None] | None = None, on_done: Callable[[int, str], None] | None = None,
+    executor: str = "local", scheduler: str | None = None, chunk_seconds: float | None = None,
 ) -> list[Outcome]:
-    """Run the jobs (in process for ``workers == 1``, else in worker processes);
-    ``on_iteration(run_id, record)`` after each stored iteration, ``on_done(run_id, status)``
-    when a run ends. On SIGINT/SIGTERM, KeyboardInterrupt or any error of the parent,
-    the runs not ended are marked interrupted and the exception is raised."""
-    if workers <= 0:
-        raise InvalidValueError(f"--workers must be a positive integer, got {workers}")
+    """Run the jobs: with the ``local`` executor in process for ``workers == 1``, else in
+    worker processes; with ``dask`` as tasks on the Dask scheduler at ``scheduler`` (or on
+    a LocalCluster of ``workers`` processes started here; see :mod:`gamps_cli.cluster`,
+    ``chunk_seconds`` its work per task). ``on_iteration(run_id, record)`` after each
+    stored iteration, ``on_done(run_id, status)`` when a run ends. On SIGINT/SIGTERM,
+    KeyboardInterrupt or any error of the parent, the runs not ended are marked
+    interrupted and the exception is raised. Both executors give the same results bit
+    for bit; this process is the only database writer in both."""
+    from gamps_cli.cluster import check_executor
+
+    check_executor(executor, scheduler, workers)
+    if workers is None:
+        workers = 1
     by_id = {j.run_id: j for j in jobs}
     finals: dict[int, float] = {}
     results: dict[int, tuple[str, str]] = {}
@@ -301,7 +314,12 @@ def execute(
 
     try:
         with _Stop() as stop, lease:
-            if workers == 1 or len(jobs) <= 1:
+            if executor == "dask":
+                from gamps_cli.cluster import execute_runs
+
+                execute_runs(store, jobs, workers=workers, scheduler=scheduler, write=write, end=end, stop=stop,
+                             chunk_seconds=chunk_seconds)
+            elif workers == 1 or len(jobs) <= 1:
                 with _one_thread():
                     _execute_here(store, jobs, write, end, stop)
             else:
@@ -315,13 +333,18 @@ def execute(
                     status, reason, False, finals.get(rid)) for rid, (status, reason) in results.items()]
 
 
-def _start(store: Store, j: Job) -> TrajectoryBatch:
-    """What a job needs to start -- its dataset, and its checkpoint checked -- or the
-    reason it cannot (a missing or corrupt file, an unreadable checkpoint)."""
+def _check_checkpoint(j: Job) -> None:
+    """A job's checkpoint, if it has one, is one of its run (else the reason it is not)."""
     if j.checkpoint is not None:
         from gamps_cli.validate import checkpoint_state
 
         checkpoint_state(j.checkpoint, run_id=j.run_id, max_k=j.spec.cfg.iterations)
+
+
+def _start(store: Store, j: Job) -> TrajectoryBatch:
+    """What a job needs to start -- its dataset, and its checkpoint checked -- or the
+    reason it cannot (a missing or corrupt file, an unreadable checkpoint)."""
+    _check_checkpoint(j)
     return store.load_dataset(j.dataset)
 
 

@@ -1,0 +1,325 @@
+"""The Dask executor: the (config, seed) runs of a sweep, and the per-dataset / per-model
+tasks of the other stages, as tasks on a Dask distributed cluster (``distributed``,
+imported here only, inside the functions that use it).
+
+Design: the driver (the ``gamps`` process) stays the only database writer, for SQLite
+and PostgreSQL alike. It already holds the runs' leases and renews their heartbeats;
+SQLite on a directory shared between machines is unsafe for many writers; and one code
+path writes for both executors. Workers read their inputs (datasets, models) from the
+shared artifact directory (``--home``), checked against their sha256, and return small
+results: the records of the iterations they ran with the checkpoint after each, or the
+rows' data (a dataset's batch, a model's fitted state, an evaluation's metrics).
+
+A run is a chain of tasks, each running a chunk of iterations (up to
+:data:`CHUNK_SECONDS` of work) from the run's last checkpoint; the driver stores every
+iteration of a chunk with its checkpoint as the local executor does, then submits the
+next chunk. A worker that dies loses at most the chunk it was running: Dask runs the
+chunk again on another worker (up to ``distributed.scheduler.allowed-failures`` times,
+then the run is recorded interrupted, or failed if nothing of it is stored). A run that
+raises is recorded failed with its reason, and the others go on. Since a run resumed
+from a checkpoint is bit-identical to one never stopped, the results equal those of
+the local executor bit for bit, however the runs are cut into chunks.
+
+Without a scheduler address a :class:`distributed.LocalCluster` (worker processes on
+loopback, one thread each) is started for the command and closed after it.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import time
+from collections import OrderedDict, deque
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+from gamps_cli.errors import GampsError, InvalidValueError
+
+EXECUTORS = ("local", "dask")
+CHUNK_SECONDS = 2.0
+"""Work per task of a run: a lost worker loses at most this much; a first SIGINT waits
+for it (then the runs are interrupted)."""
+CONNECT_TIMEOUT = 10.0
+"""Seconds to reach a scheduler given by address."""
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+"""The environment of the LocalCluster's worker processes (one thread, as everywhere)."""
+
+
+class SchedulerError(GampsError):
+    """A Dask scheduler that cannot be reached."""
+
+
+def check_executor(executor: str, scheduler: str | None, workers: int | None = None) -> None:
+    """The executor options as given: ``--executor local|dask``, ``--scheduler`` only with
+    dask, ``--workers`` (the LocalCluster's size) not with ``--scheduler``."""
+    if executor not in EXECUTORS:
+        raise InvalidValueError(f"unknown --executor {executor!r}: use one of {', '.join(EXECUTORS)}")
+    if scheduler is not None and executor != "dask":
+        raise InvalidValueError(f"--scheduler {scheduler} needs --executor dask: add --executor dask, or drop --scheduler "
+                                "to run here")
+    if scheduler is not None and not scheduler.strip():
+        raise InvalidValueError("--scheduler is empty: give the scheduler's address, e.g. tcp://HOST:8786")
+    if workers is not None and workers <= 0:
+        raise InvalidValueError(f"--workers must be a positive integer, got {workers}")
+
+
+# ---------------------------------------------------------------------------- the cluster
+@contextmanager
+def dask_client(scheduler: str | None, workers: int | None = None) -> Iterator[Any]:
+    """A client of the scheduler at ``scheduler``, or of a LocalCluster of ``workers``
+    worker processes (default: the CPUs) started here and closed on exit."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    cluster = None
+    if scheduler is None:
+        n = workers or os.cpu_count() or 1
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=logging.ERROR, env=dict(WORKER_ENV))
+        client = Client(cluster)
+    else:
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT)
+        except (OSError, TimeoutError, ValueError) as e:
+            why = " ".join(str(e).split())[:200] or type(e).__name__
+            raise SchedulerError(
+                f"cannot reach the Dask scheduler at {scheduler} within {CONNECT_TIMEOUT:.0f} s ({why}): start it "
+                f"(`dask scheduler`) and its workers (`dask worker {scheduler} --nthreads 1`), fix the address, or drop "
+                "--scheduler to start a local cluster") from None
+    try:
+        yield client
+    finally:
+        try:
+            client.close()
+        finally:
+            if cluster is not None:
+                cluster.close()
+
+
+def _slots(client) -> int:
+    """Worker threads of the cluster now (at least 1, so that a sweep waits for workers)."""
+    try:
+        return max(1, sum(client.nthreads().values()))
+    except Exception:  # the scheduler is busy or reconnecting: keep what is in flight
+        return 1
+
+
+class ArtifactFiles:
+    """The artifact directory of a store without its database: what a worker reads
+    (datasets, models), with the store's own checks (sha256, schema of the file)."""
+
+    def __init__(self, home: str | os.PathLike) -> None:
+        from gamps_cli.store import Store
+
+        class _Files(Store):
+            def __init__(self, home: Path) -> None:  # no database: only the artifact methods are used
+                self.home = home
+
+        self._files = _Files(Path(home))
+
+    def load_dataset(self, ref: "Ref"):
+        return self._files.load_dataset(ref)
+
+    def load_model_state(self, ref: "Ref") -> dict[str, Any]:
+        return self._files.load_model_state(ref)
+
+
+@dataclass(frozen=True)
+class Ref:
+    """An artifact row as a worker needs it (id, env, file and its sha256)."""
+
+    id: int
+    env_id: str
+    path: str
+    sha256: str
+
+    @classmethod
+    def of(cls, row) -> "Ref":
+        return cls(row.id, row.env_id, row.path, row.sha256)
+
+
+_CACHE: OrderedDict[tuple[str, str, str], Any] = OrderedDict()
+_CACHE_SIZE = 16
+
+
+def cached_dataset(home: str, ref: Ref):
+    """A worker's dataset, read once per worker process (the runs of one dataset share it)."""
+    key = (home, ref.path, ref.sha256)
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    batch = ArtifactFiles(home).load_dataset(ref)
+    _CACHE[key] = batch
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return batch
+
+
+def _one_thread() -> None:
+    import torch
+
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+
+
+# ---------------------------------------------------------------------------- runs as chains of chunks
+@dataclass(frozen=True)
+class Chunk:
+    """A task: iterations of one run from its checkpoint, for up to ``seconds``."""
+
+    run_id: int
+    cfg: Any
+    seed: int
+    home: str
+    dataset: Ref
+    checkpoint: bytes | None
+    seconds: float
+
+
+@dataclass
+class ChunkResult:
+    run_id: int
+    records: list = field(default_factory=list)
+    """(IterationRecord, checkpoint after it) of each iteration run."""
+    status: str | None = None
+    """None: the run goes on (submit its next chunk); else finished or failed."""
+    reason: str = ""
+    worker: str = ""
+
+
+def run_chunk(chunk: Chunk) -> ChunkResult:
+    """On a worker: the iterations of ``chunk`` (as :func:`gamps_cli.train.run_loop` runs
+    them, from the checkpoint) until ``chunk.seconds`` have passed or the run ends. A
+    failure of the run (its dataset missing, a divergence, a bug) is returned with the
+    iterations before it, not raised: an exception of the task means a lost worker."""
+    import platform
+
+    import torch
+
+    from gamps_cli.runner import failure_reason
+    from gamps_cli.train import Loop, load_state, save_state
+
+    _one_thread()
+    out = ChunkResult(chunk.run_id, worker=f"{platform.node()} pid {os.getpid()}")
+    cfg = chunk.cfg
+    try:
+        batch = cached_dataset(chunk.home, chunk.dataset)
+        t0 = time.perf_counter()
+        with torch.random.fork_rng(devices=[]):
+            loop = Loop(cfg, batch, chunk.seed, load_state(chunk.checkpoint) if chunk.checkpoint else None)
+            while loop.k < cfg.iterations:
+                rec, stop = loop.step()
+                out.records.append((rec, save_state(loop.state())))
+                if stop:
+                    out.status = "finished"
+                    out.reason = f"ESS/N fell below {cfg.min_ess_ratio} at iteration {rec.k} (ESS = {rec.ess:.2f})"
+                    return out
+                if time.perf_counter() - t0 >= chunk.seconds:
+                    return out
+            out.records.append((loop.final(), save_state(loop.state())))
+            out.status = "finished"
+    except Exception as e:
+        out.status, out.reason = "failed", failure_reason(e)
+    return out
+
+
+def execute_runs(store, jobs: list, *, workers: int | None, scheduler: str | None, write: Callable, end: Callable,
+                 stop, chunk_seconds: float | None = None) -> None:
+    """The jobs of :func:`gamps_cli.runner.execute` on a Dask cluster; ``write`` and ``end``
+    are the runner's (the driver writes). As many runs are in flight as the cluster has
+    worker threads, plus one (so a worker finishing a chunk finds the next task waiting).
+    A first SIGINT/SIGTERM (``stop.requested``) stops submitting: the chunks in flight
+    are stored, then KeyboardInterrupt is raised (the runner marks the runs interrupted);
+    a second raises at once."""
+    from distributed import KilledWorker
+
+    from gamps_cli.runner import _check_checkpoint, failure_reason
+
+    seconds = CHUNK_SECONDS if chunk_seconds is None else chunk_seconds
+    home = str(Path(store.home).resolve())
+    pending = deque(jobs)
+    stored: dict[int, bool] = {j.run_id: j.start_k > 0 for j in jobs}
+    done: queue.Queue = queue.Queue()
+    inflight: dict[Any, Any] = {}  # future -> job
+
+    with dask_client(scheduler, workers) as client:
+        def submit(job, checkpoint: bytes | None) -> None:
+            task = Chunk(job.run_id, job.spec.cfg, job.spec.seed, home, Ref.of(job.dataset), checkpoint, seconds)
+            f = client.submit(run_chunk, task, pure=False, retries=0, key=f"gamps-run-{job.run_id}-{time.time_ns()}")
+            inflight[f] = job
+            f.add_done_callback(done.put)
+
+        slots, checked = _slots(client), time.monotonic()
+        while pending or inflight:
+            if not stop.requested:
+                if time.monotonic() - checked > 2.0:
+                    slots, checked = _slots(client), time.monotonic()
+                while pending and len(inflight) < slots + 1:
+                    job = pending.popleft()
+                    try:
+                        _check_checkpoint(job)
+                    except Exception as e:  # the run cannot start: recorded, the others go on
+                        end(job.run_id, "failed", failure_reason(e))
+                        continue
+                    submit(job, job.checkpoint)
+            elif not inflight:
+                break
+            if not inflight:
+                continue
+            try:
+                f = done.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            job = inflight.pop(f, None)
+            if job is None:
+                continue
+            if f.status == "finished":
+                res: ChunkResult = f.result()
+                for rec, state in res.records:
+                    write(job.run_id, rec, state)
+                    stored[job.run_id] = True
+                if res.status is not None:
+                    end(job.run_id, res.status, res.reason)
+                elif not stop.requested:
+                    submit(job, res.records[-1][1])
+            elif f.status == "error":
+                e = f.exception()
+                if isinstance(e, KilledWorker):
+                    how = f"its Dask worker died running it, on every allowed attempt ({e})"
+                    if stored[job.run_id]:
+                        end(job.run_id, "interrupted", f"{how}: --resume continues it")
+                    else:
+                        end(job.run_id, "failed", f"{how}, before its first iteration was stored")
+                else:  # the task could not run (e.g. gamps is not importable on the worker)
+                    end(job.run_id, "failed", failure_reason(e))
+            else:  # cancelled: the scheduler went away
+                raise SchedulerError(f"the Dask scheduler cancelled run {job.run_id}'s task (lost connection?): "
+                                     "--resume continues the unfinished runs")
+            del f
+    if stop.requested:
+        raise KeyboardInterrupt
+
+
+# ---------------------------------------------------------------------------- the other stages
+def map_ordered(fn: Callable, items: Iterable, *, executor: str = "local", scheduler: str | None = None,
+                workers: int | None = None) -> Iterator[Any]:
+    """``fn(item)`` for each item, yielded in the items' order (so that the driver writes
+    rows in the same order, with the same ids, as the local executor). Local: each one
+    computed here when its turn comes. Dask: all submitted at once, on a cluster."""
+    items = list(items)
+    if executor == "local":
+        for it in items:
+            yield fn(it)
+        return
+    if not items:
+        return
+    with dask_client(scheduler, workers) as client:
+        futures = [client.submit(fn, it, pure=False, retries=0, key=f"gamps-{fn.__name__}-{i}-{time.time_ns()}")
+                   for i, it in enumerate(items)]
+        for i in range(len(futures)):
+            f = futures[i]
+            futures[i] = None  # released once read
+            yield f.result()  # a task's exception is raised here, as it would be locally
