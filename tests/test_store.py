@@ -33,8 +33,9 @@ GRID = get_domain("gridworld-v0")
 
 
 # =========================================================================== helpers
-def make_store(tmp_path: Path, name: str = "gamps.db") -> Store:
-    return Store(f"sqlite:///{tmp_path / name}", tmp_path / "home")
+def make_store(tmp_path: Path, url: str | None = None) -> Store:
+    """The store of ``url`` (default: SQLite in ``tmp_path``) with its files in ``tmp_path / "home"``."""
+    return Store(url or f"sqlite:///{tmp_path / 'gamps.db'}", tmp_path / "home")
 
 
 def gridworld_batch(n: int = 60, seed: int = 0, role: str = "train") -> TrajectoryBatch:
@@ -85,11 +86,11 @@ def files_in(d: Path) -> list[Path]:
 
 
 # =========================================================================== round trips
-def test_parquet_round_trip_gridworld_is_lossless(tmp_path):
+def test_parquet_round_trip_gridworld_is_lossless(tmp_path, db_url):
     batch = gridworld_batch(60, seed=0)
     assert int(batch.lengths_N.max()) == batch.horizon  # this seed reaches the time limit
     assert batch.truncated_NT.any() and batch.terminated_NT.any()
-    store = make_store(tmp_path)
+    store = make_store(tmp_path, db_url)
     row = add_grid(store, batch)
     assert (tmp_path / "home" / row.path).is_file()
     assert row.path.endswith(".parquet") and row.path.startswith("datasets/")
@@ -98,7 +99,7 @@ def test_parquet_round_trip_gridworld_is_lossless(tmp_path):
     assert_batches_equal(store.load_dataset(row), batch)
     assert_batches_equal(store.load_dataset(row.id), batch)
     # and from a fresh Store on the same files (nothing cached in memory)
-    assert_batches_equal(make_store(tmp_path).load_dataset(row.id), batch)
+    assert_batches_equal(make_store(tmp_path, db_url).load_dataset(row.id), batch)
 
 
 def test_parquet_file_is_plain_parquet_with_documented_columns(tmp_path):
@@ -144,12 +145,12 @@ def test_frame_round_trip_vector_observations_ragged():
     assert_batches_equal(TrajectoryBatch.from_frame(back), batch)
 
 
-def test_store_round_trip_vector_observations(tmp_path):
+def test_store_round_trip_vector_observations(tmp_path, db_url):
     batch = synthetic_vector_batch(lengths=(5, 2, 2, 1, 4), seed=3)
-    store = make_store(tmp_path)
+    store = make_store(tmp_path, db_url)
     row = store.add_dataset(batch, env_id="test/Vector-v0", seed=3, role="train", policy_seed=0)
     assert row.n_transitions == 14
-    assert_batches_equal(make_store(tmp_path).load_dataset(row.id), batch)
+    assert_batches_equal(make_store(tmp_path, db_url).load_dataset(row.id), batch)
 
 
 def test_from_frame_rejects_bad_tables():
@@ -168,8 +169,8 @@ def test_from_frame_rejects_bad_tables():
 
 # =========================================================================== checksums
 @pytest.fixture
-def stored(tmp_path):
-    store = make_store(tmp_path)
+def stored(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     row = add_grid(store, gridworld_batch(30, seed=0))
     return store, row, tmp_path / "home" / row.path
 
@@ -233,12 +234,12 @@ def test_parquet_of_another_shape_with_matching_sha_is_refused(stored):
         store.load_dataset(row.id)
 
 
-def test_model_file_checks(tmp_path):
-    store = make_store(tmp_path)
+def test_model_file_checks(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     ds = add_grid(store, gridworld_batch(30, seed=0))
     state = {"W": torch.arange(20, dtype=torch.float64).reshape(4, 5)}
     mo = store.add_model(dataset=ds, kind="effect", weighting="ml", q=2.0, state=state, fit_loss=0.5, fit_iterations=3)
-    loaded = make_store(tmp_path).load_model_state(store.get_model(mo.id))
+    loaded = make_store(tmp_path, db_url).load_model_state(store.get_model(mo.id))
     assert torch.equal(loaded["W"], state["W"]) and loaded["W"].dtype == torch.float64
     path = tmp_path / "home" / mo.path
     path.write_bytes(path.read_bytes()[:-3])
@@ -250,8 +251,8 @@ def test_model_file_checks(tmp_path):
 
 
 # =========================================================================== atomicity
-def test_failed_parquet_write_leaves_neither_row_nor_file(tmp_path, monkeypatch):
-    store = make_store(tmp_path)
+def test_failed_parquet_write_leaves_neither_row_nor_file(tmp_path, db_url, monkeypatch):
+    store = make_store(tmp_path, db_url)
 
     def half_write_then_fail(path: Path, data: bytes) -> str:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -262,7 +263,7 @@ def test_failed_parquet_write_leaves_neither_row_nor_file(tmp_path, monkeypatch)
     with pytest.raises(OSError, match="No space"):
         add_grid(store, gridworld_batch(30))
     assert store.datasets(role=None) == []
-    assert make_store(tmp_path).datasets(role=None) == []
+    assert make_store(tmp_path, db_url).datasets(role=None) == []
     assert files_in(tmp_path / "home" / "datasets") == []
 
     monkeypatch.undo()  # the store stays usable
@@ -271,8 +272,8 @@ def test_failed_parquet_write_leaves_neither_row_nor_file(tmp_path, monkeypatch)
     assert files_in(tmp_path / "home" / "datasets") == [tmp_path / "home" / row.path]
 
 
-def test_failed_rename_leaves_no_temporary_file(tmp_path, monkeypatch):
-    store = make_store(tmp_path)
+def test_failed_rename_leaves_no_temporary_file(tmp_path, db_url, monkeypatch):
+    store = make_store(tmp_path, db_url)
 
     def no_rename(src, dst):
         raise OSError("rename failed")
@@ -285,8 +286,8 @@ def test_failed_rename_leaves_no_temporary_file(tmp_path, monkeypatch):
     assert files_in(tmp_path / "home" / "datasets") == []  # neither the target nor a .tmp
 
 
-def test_failed_model_write_leaves_neither_row_nor_file(tmp_path, monkeypatch):
-    store = make_store(tmp_path)
+def test_failed_model_write_leaves_neither_row_nor_file(tmp_path, db_url, monkeypatch):
+    store = make_store(tmp_path, db_url)
     ds = add_grid(store, gridworld_batch(30))
 
     def fail(path, data):
@@ -342,13 +343,13 @@ def test_database_with_unrelated_tables_is_refused(tmp_path):
     assert tables == {"customers"}  # no gamps tables were added to someone else's database
 
 
-def test_schema_version_mismatch_is_refused(tmp_path):
-    store = make_store(tmp_path)
+def test_schema_version_mismatch_is_refused(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     with store.session() as s:
         s.get(Meta, "schema_version").value = "999"
     store.engine.dispose()
     with pytest.raises(SchemaError, match="999") as ei:
-        make_store(tmp_path)
+        make_store(tmp_path, db_url)
     assert str(store_mod.SCHEMA_VERSION) in str(ei.value)
 
 
@@ -357,20 +358,20 @@ def test_bad_url_is_a_schema_error(tmp_path):
         Store("not-a-url", tmp_path / "home")
 
 
-def test_new_store_records_schema_version(tmp_path):
-    store = make_store(tmp_path)
+def test_new_store_records_schema_version(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     with store.session() as s:
         assert s.get(Meta, "schema_version").value == str(store_mod.SCHEMA_VERSION)
     names = set(sa.inspect(store.engine).get_table_names())
     assert {"datasets", "models", "evaluations", "runs", "iterations", "gamps_meta"} <= names
 
 
-def test_reopening_a_good_store_sees_the_same_rows(tmp_path):
-    store = make_store(tmp_path)
+def test_reopening_a_good_store_sees_the_same_rows(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     a = add_grid(store, gridworld_batch(30, seed=0))
     b = add_grid(store, gridworld_batch(30, seed=0, role="validation"), role="validation", train_id=a.id)
     store.engine.dispose()
-    again = make_store(tmp_path)
+    again = make_store(tmp_path, db_url)
     rows = again.datasets(role=None)
     assert [(r.id, r.role, r.train_id, r.sha256, r.path) for r in rows] == \
         [(a.id, "train", None, a.sha256, a.path), (b.id, "validation", a.id, b.sha256, b.path)]
@@ -380,15 +381,15 @@ def test_reopening_a_good_store_sees_the_same_rows(tmp_path):
 
 
 # =========================================================================== provenance
-def test_every_row_carries_provenance(tmp_path):
-    store = make_store(tmp_path)
+def test_every_row_carries_provenance(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     pipeline.collect(store, GRID, n=30, seeds=[3], n_validation=30, policy_seed=0)
     ds = store.datasets()
     pipeline.fit_models(store, ds, weighting="gamps", q=2.0)
     pipeline.evaluate_models(store, store.models())
     store.engine.dispose()
 
-    fresh = make_store(tmp_path)
+    fresh = make_store(tmp_path, db_url)
     with fresh.session() as s:
         rows = (list(s.scalars(sa.select(DatasetRow))) + list(s.scalars(sa.select(ModelRow)))
                 + list(s.scalars(sa.select(EvaluationRow))))
@@ -464,22 +465,22 @@ def test_non_parquet_file_message_says_how_to_fix(stored):
     assert "rerun" in msg or "delete" in msg, msg
 
 
-def test_non_integer_schema_version_is_a_schema_error(tmp_path):
-    store = make_store(tmp_path)
+def test_non_integer_schema_version_is_a_schema_error(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     with store.session() as s:
         s.get(Meta, "schema_version").value = "abc"
     store.engine.dispose()
     with pytest.raises(SchemaError, match="abc"):
-        make_store(tmp_path)
+        make_store(tmp_path, db_url)
 
 
-def test_missing_table_is_named(tmp_path):
-    store = make_store(tmp_path)
+def test_missing_table_is_named(tmp_path, db_url):
+    store = make_store(tmp_path, db_url)
     with store.engine.begin() as con:
         con.exec_driver_sql("DROP TABLE iterations")
     store.engine.dispose()
     with pytest.raises(SchemaError) as ei:
-        make_store(tmp_path)
+        make_store(tmp_path, db_url)
     msg = str(ei.value)
     # the version is right (1 == 1); the message must say what is actually wrong
     assert "iterations" in msg, msg
@@ -492,10 +493,10 @@ def test_home_that_is_a_file_is_a_gamps_error(tmp_path):
         Store(f"sqlite:///{tmp_path / 'g.db'}", f)
 
 
-def test_schema_1_store_is_migrated_in_place(tmp_path):
+def test_schema_1_store_is_migrated_in_place(tmp_path, db_url):
     """A store made by schema 1 (no iterations.metrics) opens, is upgraded to the current
     schema, keeps its rows, and takes per-iteration metrics afterwards."""
-    store = make_store(tmp_path)
+    store = make_store(tmp_path, db_url)
     run = store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={}, config_hash="h", experiment=None)
     store.record_iteration(run.id, k=0, ret=-1.0, grad_norm=1.0, ess=2.0, fit_loss=None, times={}, iterations_done=1, checkpoint=b"x")
     with store.engine.begin() as conn:  # make it a schema-1 store, as an older gamps wrote it
@@ -504,9 +505,8 @@ def test_schema_1_store_is_migrated_in_place(tmp_path):
             conn.execute(sa.text(f"ALTER TABLE {table} DROP COLUMN host"))
         conn.execute(sa.text("UPDATE gamps_meta SET value = '1' WHERE key = 'schema_version'"))
     store.engine.dispose()
-    cols = {r[1] for r in sqlite3.connect(tmp_path / "gamps.db").execute("PRAGMA table_info(iterations)")}
-    assert "metrics" not in cols
-    store = make_store(tmp_path)
+    assert "metrics" not in {c["name"] for c in sa.inspect(sa.create_engine(db_url)).get_columns("iterations")}
+    store = make_store(tmp_path, db_url)
     with store.session() as s:
         assert s.get(Meta, "schema_version").value == str(store_mod.SCHEMA_VERSION)
     frame = store.iterations_frame([run.id])

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, TypeVar
 
 import sqlalchemy as sa
-from sqlalchemy import event
 from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -26,7 +25,8 @@ from gamps_cli.errors import (CorruptArtifactError, DuplicateError, LeaseLostErr
                               StoreBusyError)
 from gamps_cli.store import artifacts
 from gamps_cli.store.artifacts import sha256_of
-from gamps_cli.store.dialects import BUSY_TIMEOUT, is_lock_error, sqlite_begin, sqlite_connect
+from gamps_cli.store import dialects
+from gamps_cli.store.dialects import BUSY_TIMEOUT, is_lock_error, is_unique_violation
 from gamps_cli.store.schema import (COLUMNS_SINCE, MIGRATIONS, REPEATABLE_MIGRATIONS, SCHEMA_SINCE, SCHEMA_VERSION, Base,
                                     DatasetRow, EvaluationRow, IterationRow, Meta, ModelRow, RunRow, fit_key, utcnow)
 
@@ -47,6 +47,12 @@ T = TypeVar("T")
 
 class _NotHeld(Exception):
     """Inside a transaction: the run is not leased to this process (rolls it back)."""
+
+
+def _reason(reason: str | None) -> str | None:
+    """A run's reason as its column holds it (PostgreSQL refuses a longer VARCHAR value)."""
+    limit = RunRow.__table__.c.reason.type.length
+    return reason if reason is None or len(reason) <= limit else reason[: limit - 3] + "..."
 
 
 def fitted_with(model: ModelRow, fit_settings: dict[str, Any] | None) -> bool:
@@ -128,15 +134,14 @@ class Store:
         except OSError as e:
             raise SchemaError(f"cannot use {str(self.home)!r} as the artifact directory ({e.strerror}): pass --home DIR (or GAMPS_HOME) naming a writable directory") from None
         try:
-            self.engine = sa.create_engine(url)
+            self.engine = sa.create_engine(url, **dialects.engine_options(url, busy_timeout))
         except (sa.exc.ArgumentError, ImportError, ValueError) as e:
             raise SchemaError(f"cannot open database URL {url!r}: {e}; give a SQLAlchemy URL such as sqlite:///gamps.db") from None
-        if self.engine.dialect.name == "sqlite":
-            event.listen(self.engine, "connect", functools.partial(sqlite_connect, busy_ms=int(busy_timeout * 1000)))
-            event.listen(self.engine, "begin", sqlite_begin)
+        dialects.configure(self.engine, busy_timeout)
         self._writer = self.engine.execution_options(gamps_write=True)  # SQLite: BEGIN IMMEDIATE
         self._sessions = sessionmaker(self._writer, expire_on_commit=False)
-        self._readers = sessionmaker(self.engine, expire_on_commit=False)
+        self._readers = sessionmaker(self.engine.execution_options(**dialects.reader_options(self.engine)),
+                                     expire_on_commit=False)
         self._check_schema()
 
     @classmethod
@@ -201,8 +206,7 @@ class Store:
         """A transaction that holds the database's write lock from its start, so that
         what it reads (is the store there? its version?) stays true until it commits."""
         with self._writer.begin() as conn:
-            if self.engine.dialect.name == "postgresql":
-                conn.execute(sa.text("SELECT pg_advisory_xact_lock(7270343)"))  # 'gamps' schema lock
+            dialects.schema_lock(conn)
             yield conn
 
     def _create(self) -> None:
@@ -316,14 +320,33 @@ class Store:
 
     def _get_or_add(self, insert: Callable[[Session], T], find: Callable[[], T | None]) -> tuple[T, bool]:
         """Insert a row (``insert``), or, when another process inserted its identity first,
-        the row it inserted (``find``); and whether it is new."""
-        try:
-            return self._write(insert), True
-        except IntegrityError:
-            row = find()
-            if row is None:  # another constraint (a foreign key): not a duplicate
-                raise
-            return row, False
+        the row it inserted (``find``); and whether it is new. The database's unique
+        indexes decide (on PostgreSQL the insert waits for a concurrent one of the same
+        identity to commit or roll back); any other integrity error is raised."""
+        for attempt in range(LOCK_RETRIES + 1):
+            try:
+                return self._write(insert), True
+            except IntegrityError as e:
+                if not is_unique_violation(e):
+                    raise
+                row = find()
+                if row is not None:
+                    return row, False
+                if attempt == LOCK_RETRIES:  # deleted again each time before we could read it
+                    raise
+        raise AssertionError("unreachable")
+
+    def _write_replacing(self, fn: Callable[[Session], T]) -> T:
+        """``fn(session)``, which deletes a row and inserts its replacement, rerun when
+        another process inserted one in between (a unique violation: PostgreSQL's
+        READ COMMITTED; never on SQLite, whose writers are serialised)."""
+        for attempt in range(LOCK_RETRIES + 1):
+            try:
+                return self._write(fn)
+            except IntegrityError as e:
+                if not is_unique_violation(e) or attempt == LOCK_RETRIES:
+                    raise
+        raise AssertionError("unreachable")
 
     # -- artifacts ------------------------------------------------------------
     def artifact_path(self, rel: str) -> Path:
@@ -568,10 +591,7 @@ class Store:
             s.add(row)
             return row
 
-        try:
-            return self._write(replace)
-        except IntegrityError:  # another process inserted one after our delete (not on SQLite): replace it
-            return self._write(replace)
+        return self._write_replacing(replace)
 
     def evaluation_for(self, model_id: int) -> EvaluationRow | None:
         with self.reading() as s:
@@ -690,12 +710,14 @@ class Store:
         """The iteration's row and the run's checkpoint, in one transaction, by the run's
         lease holder (:class:`LeaseLostError` otherwise: nothing is written)."""
         def write(s: Session) -> None:
-            s.merge(IterationRow(run_id=run_id, k=k, ret=ret, grad_norm=grad_norm, ess=ess, fit_loss=fit_loss, times=times,
-                                 metrics=metrics or {}))
+            # The run's row first: on PostgreSQL the update locks it until the commit, so a
+            # process taking the run over waits for (or excludes) this iteration.
             done = s.execute(sa.update(RunRow).where(self._held_here(run_id)).values(
                 iterations_done=iterations_done, checkpoint=checkpoint, status="running", heartbeat_at=utcnow()))
             if done.rowcount != 1:
-                raise _NotHeld  # rolls the iteration back
+                raise _NotHeld  # nothing written
+            s.merge(IterationRow(run_id=run_id, k=k, ret=ret, grad_norm=grad_norm, ess=ess, fit_loss=fit_loss, times=times,
+                                 metrics=metrics or {}))
 
         try:
             self._write(write)
@@ -705,7 +727,7 @@ class Store:
     def end_run(self, run_id: int, status: str, reason: str | None = None) -> bool:
         """Set the final status of a run this process holds and release its lease;
         false (and nothing written) if this process does not hold it."""
-        values: dict[str, Any] = {"status": status, "reason": reason, "lease_host": None, "lease_pid": None}
+        values: dict[str, Any] = {"status": status, "reason": _reason(reason), "lease_host": None, "lease_pid": None}
         if status in ("finished", "failed"):
             values["finished_at"] = utcnow()
         stmt = sa.update(RunRow).where(self._held_here(run_id)).values(**values)
@@ -713,7 +735,7 @@ class Store:
 
     def set_run_status(self, run_id: int, status: str, reason: str | None = None) -> None:
         """Set a run's status whoever holds it (a status other than running releases the lease)."""
-        values: dict[str, Any] = {"status": status, "reason": reason}
+        values: dict[str, Any] = {"status": status, "reason": _reason(reason)}
         if status in ("finished", "failed"):
             values["finished_at"] = utcnow()
         if status != "running":

@@ -64,8 +64,30 @@ def to_json(obj: Any) -> str:
 
 
 
+class JSONText(sa.TypeDecorator):
+    """JSON kept as text, parsed and written by Python's json (NaN and infinities
+    included, as in SQLite's JSON columns): PostgreSQL's json type refuses them, and a
+    model's config holds q = inf."""
+
+    impl = sa.Text
+    cache_ok = True
+
+    def process_bind_param(self, value, dialect):
+        return None if value is None else json.dumps(value)
+
+    def process_result_value(self, value, dialect):
+        return None if value is None else json.loads(value)
+
+
+Json = JSON().with_variant(JSONText(), "postgresql")
+"""JSON columns: SQLite's JSON (text), text parsed by Python on PostgreSQL (:class:`JSONText`)."""
+Int64 = sa.BigInteger().with_variant(sa.Integer(), "sqlite")
+"""Integer columns: 64-bit (seeds and sizes are, gamps_cli.validate.INT64_MAX); SQLite's
+INTEGER is 64-bit already, and an ``INTEGER PRIMARY KEY`` is the rowid."""
+
+
 class Base(DeclarativeBase):
-    type_annotation_map = {dict[str, Any]: JSON}
+    type_annotation_map = {dict[str, Any]: Json, int: Int64}
 
 
 class Provenance:
@@ -153,7 +175,7 @@ class IterationRow(Base):
     ess: Mapped[float | None]
     fit_loss: Mapped[float | None]
     times: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON, default=dict)  # schema 2: further per-iteration metrics (bounds, ...)
+    metrics: Mapped[dict[str, Any] | None] = mapped_column(Json, default=dict)  # schema 2: further per-iteration metrics (bounds, ...)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
@@ -180,7 +202,7 @@ def fit_key(weighting: str, q: float, fit_settings: dict[str, Any] | None) -> st
 def _migrate_1_to_2(conn) -> None:
     """Schema 2 adds ``iterations.metrics`` (JSON, per-iteration metrics such as the
     Theorem 3.1 bound terms along a run)."""
-    conn.execute(sa.text("ALTER TABLE iterations ADD COLUMN metrics JSON"))
+    conn.execute(sa.text(f"ALTER TABLE iterations ADD COLUMN metrics {Json.compile(dialect=conn.dialect)}"))
 
 
 def _migrate_2_to_3(conn) -> None:
@@ -213,7 +235,7 @@ def _migrate_3_to_4(conn) -> None:
     """
     present = {t: {c["name"] for c in sa.inspect(conn).get_columns(t)} for t in ("models", "runs")}
     for table, column, type_ in (("models", "fit_key", String(64)), ("runs", "lease_host", String(255)),
-                                 ("runs", "lease_pid", sa.Integer()), ("runs", "heartbeat_at", sa.DateTime())):
+                                 ("runs", "lease_pid", Int64), ("runs", "heartbeat_at", sa.DateTime())):
         if column not in present[table]:
             ddl = type_.compile(dialect=conn.dialect) + (" NOT NULL DEFAULT ''" if column == "fit_key" else "")
             conn.execute(sa.text(f"ALTER TABLE {table} ADD COLUMN {column} {ddl}"))
