@@ -1,15 +1,46 @@
-"""Benchmarks (``make bench``): wall times of the paper's protocols on this machine.
+"""Benchmarks (``make bench``): the speed of the paper's protocols on this machine.
 
-Prints a table and saves the figures as JSON. Speed targets live here, never in unit
+Every figure is the median of repeated runs with its spread (quartiles, min-max and the
+number of runs) and its target (issue 11); the GAMPS iterations are also timed against a
+plain numpy implementation of the same step (:mod:`gamps_cli.bench_reference`), run
+interleaved with ours on the same data, so that "ours / reference" survives a change of
+machine (and of load: both meet the same). The other figures are also stated in units of
+that reference iteration. Prints a table, saves the figures as JSON (``--out``) and the
+README's table as Markdown beside it (``.md``). Speed targets live here, never in unit
 tests. Run: ``python -m gamps_cli.bench --out gamps-results/bench.json``.
+
+Sections (``--quick`` repeats less and skips the long grids and swimmer; ``--skip-cli``
+skips everything that starts ``gamps`` processes):
+
+- start-up: the real ``gamps`` console script (``--help``, ``train --help``, ``ls runs``,
+  ``ls experiments``, ``report table1`` on a small store, ``collect gridworld --n 10``)
+  beside a bare ``python -c "import torch"``, interleaved, after one warm-up each;
+- ``make table1``: its six command lines (five commands, the report twice) on a fresh
+  ``--home``; and the same protocol in process, stage by stage;
+- one GAMPS iteration, gridworld N = 1000 and minigolf N = 50 (M = 10, H = 20), ours
+  (``train.Loop``, one torch thread) and the reference's, phase by phase;
+- the ``figure2`` and ``figure3-minigolf`` grids through ``gamps train --workers 2`` on a
+  fresh ``--home``, with where their wall time goes (see :func:`grid_breakdown`);
+- swimmer (a fresh process, for its peak memory) and the benches of other modules when
+  they are installed: ``bench_cluster.bench_dask_overhead`` and ``bench_store.bench_write_rate``.
+
+The process and every ``gamps`` it starts use one torch and one BLAS thread, as runs do.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy / torch load: their thread pools read it once
+
+import argparse
+import datetime as dt
+import json
+import math
 import platform
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -17,17 +48,29 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-import torch
-
-from gamps_cli import pipeline
 from gamps_cli.config import get_experiment
 from gamps_cli.domains import get_domain
-from gamps_cli.report.tables import table1_frame
-from gamps_cli.store import Store, code_version, package_versions
 
-TARGETS = {"table1_total_s": 15.0, "gamps_iteration_gridworld_n1000_ms": 20.0, "figure2_grid_s": 300.0,
-           "gamps_iteration_minigolf_n50_ms": 50.0, "figure3_minigolf_grid_s": 180.0,
-           "swimmer_iteration_s": 5.0, "swimmer_rollout_min_gflops": 25.0, "swimmer_peak_memory_gib": 4.0}
+TARGETS = {
+    "startup_help_s": 0.3, "startup_command_help_s": 0.3, "startup_ls_s": 0.8, "startup_report_table1_s": 0.8,
+    "startup_compute_over_torch_s": 0.3,
+    "make_table1_s": 10.0, "gamps_iteration_gridworld_n1000_ms": 4.0, "gamps_iteration_minigolf_n50_ms": 10.0,
+    "figure2_grid_s": 90.0, "figure3_minigolf_grid_s": 10.0,
+    "swimmer_iteration_s": 5.0, "swimmer_rollout_min_gflops": 25.0, "swimmer_peak_memory_gib": 4.0,
+}
+"""Issue 11's targets (the swimmer's from issue 9)."""
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def stats(samples: list[float], scale: float = 1.0) -> dict[str, Any]:
+    """Median, quartiles (inclusive method), min, max and count of ``samples * scale``."""
+    xs = sorted(float(x) * scale for x in samples)
+    if not xs:
+        return {"median": math.nan, "q1": math.nan, "q3": math.nan, "min": math.nan, "max": math.nan, "n": 0}
+    q1, _, q3 = statistics.quantiles(xs, n=4, method="inclusive") if len(xs) > 1 else (xs[0],) * 3
+    return {"median": statistics.median(xs), "q1": q1, "q3": q3, "min": xs[0], "max": xs[-1], "n": len(xs)}
 
 
 def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
@@ -36,52 +79,344 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
     return out, time.perf_counter() - t0
 
 
-def bench_table1() -> dict[str, Any]:
-    """The full Table 1 protocol (experiment ``table1``) in process, on a fresh store."""
+def _load() -> float:
+    return os.getloadavg()[0]
+
+
+def _epoch(t: dt.datetime) -> float:
+    """A store timestamp (naive UTC) as seconds since the epoch."""
+    return t.replace(tzinfo=dt.timezone.utc).timestamp()
+
+
+def _one_torch_thread():
+    import torch
+
+    torch.set_num_threads(1)
+    return torch
+
+
+# --------------------------------------------------------------------------- processes
+
+
+def gamps_command() -> list[str]:
+    """The installed ``gamps`` console script beside this interpreter (``python -m
+    gamps_cli`` if there is none)."""
+    exe = Path(sys.executable).with_name("gamps")
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which("gamps")
+    return [found] if found else [sys.executable, "-m", "gamps_cli"]
+
+
+def process_env() -> dict[str, str]:
+    """The environment of the processes the bench starts: one thread, no inherited store."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    for k in ("GAMPS_HOME", "GAMPS_DB", "GAMPS_TORCH_THREADS"):
+        env.pop(k, None)
+    return env
+
+
+def run_timed(argv: list[str], *, stdout_path: Path | None = None, cwd: str | None = None) -> float:
+    """Wall time of one process, start to exit (it must succeed: its stderr is shown if not)."""
+    out = open(stdout_path, "wb") if stdout_path else subprocess.DEVNULL
+    try:
+        t0 = time.perf_counter()
+        p = subprocess.run(argv, env=process_env(), stdout=out, stderr=subprocess.PIPE, cwd=cwd)
+        wall = time.perf_counter() - t0
+    finally:
+        if stdout_path:
+            out.close()
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} exited with {p.returncode}: {p.stderr.decode(errors='replace')[-2000:]}")
+    return wall
+
+
+# --------------------------------------------------------------------------- start-up
+
+
+def bench_startup(repeats: int = 10) -> dict[str, Any]:
+    """Wall times of short ``gamps`` processes (the console script), each after one
+    warm-up run, the commands interleaved round by round so that a change of load meets
+    all of them; beside a bare ``python -c "import torch"`` and ``python -c pass``.
+    ``report table1`` reads a small store (``regression-table1``: 3 runs of 300 + 300
+    trajectories, made first); ``collect gridworld --n 10`` collects a new dataset each
+    time (a new ``--seed``)."""
+    g = gamps_command()
+    with tempfile.TemporaryDirectory(prefix="gamps-bench-startup-") as home:
+        h = ["--home", home]
+        for c in (["collect", "--experiment", "regression-table1"], ["fit-model", "--experiment", "regression-table1"],
+                  ["evaluate-gradient", "--experiment", "regression-table1"]):
+            run_timed(g + h + c)
+        seeds = iter(range(1000, 2000))
+        cmds: dict[str, Callable[[], list[str]]] = {
+            "python -c pass": lambda: [sys.executable, "-c", "pass"],
+            'python -c "import torch"': lambda: [sys.executable, "-c", "import torch"],
+            "gamps --help": lambda: g + ["--help"],
+            "gamps train --help": lambda: g + ["train", "--help"],
+            "gamps ls runs": lambda: g + h + ["ls", "runs"],
+            "gamps ls experiments": lambda: g + h + ["ls", "experiments"],
+            "gamps report table1": lambda: g + h + ["report", "table1", "--experiment", "regression-table1"],
+            "gamps collect gridworld --n 10": lambda: g + h + ["collect", "gridworld", "--n", "10", "--seed", str(next(seeds))],
+        }
+        times: dict[str, list[float]] = {k: [] for k in cmds}
+        load0 = _load()
+        for c in cmds.values():
+            run_timed(c())  # warm-up: the file cache, the .pyc files
+        for _ in range(repeats):
+            for name, c in cmds.items():
+                times[name].append(run_timed(c()))
+    return {"seconds": {k: stats(v) for k, v in times.items()}, "load_before": load0, "load_after": _load(),
+            "command": g}
+
+
+# --------------------------------------------------------------------------- Table 1
+
+
+MAKE_TABLE1 = (
+    ("collect", ["collect", "--experiment", "table1"]),
+    ("fit-model ml", ["fit-model", "--experiment", "table1", "--weighting", "ml"]),
+    ("fit-model gamps", ["fit-model", "--experiment", "table1", "--weighting", "gamps"]),
+    ("evaluate-gradient", ["evaluate-gradient", "--experiment", "table1"]),
+    ("report table1", ["report", "table1", "--experiment", "table1"]),
+    ("report table1 --format markdown", ["report", "table1", "--experiment", "table1", "--format", "markdown"]),
+)
+"""The command lines of ``make table1`` (the Makefile's), the last one's output to a file."""
+
+
+def bench_table1_cli(repeats: int = 3) -> dict[str, Any]:
+    """``make table1`` end to end: its command lines through the ``gamps`` console script
+    on a fresh ``--home`` each repeat (the venv warm: one unrecorded ``--help`` first)."""
+    g = gamps_command()
+    run_timed(g + ["--help"])
+    per: dict[str, list[float]] = {name: [] for name, _ in MAKE_TABLE1}
+    totals = []
+    load0 = _load()
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory(prefix="gamps-bench-table1-") as home:
+            total = 0.0
+            for name, c in MAKE_TABLE1:
+                md = Path(home) / "table1.md" if "markdown" in name else None
+                t = run_timed(g + ["--home", home] + c, stdout_path=md)
+                per[name].append(t)
+                total += t
+            totals.append(total)
+    return {"total_s": stats(totals), "commands_s": {k: stats(v) for k, v in per.items()},
+            "load_before": load0, "load_after": _load()}
+
+
+def bench_table1(repeats: int = 3) -> dict[str, Any]:
+    """The Table 1 protocol (experiment ``table1``) in process on a fresh store, stage by stage."""
+    _one_torch_thread()
+    from gamps_cli import pipeline
+    from gamps_cli.report.tables import table1_frame
+    from gamps_cli.store import Store
+
     exp = get_experiment("table1")
     domain = get_domain(exp.env)
-    with tempfile.TemporaryDirectory() as home:
-        store = Store.open(f"sqlite:///{home}/gamps.db", home)
-        stages: dict[str, float] = {}
-        t_all = time.perf_counter()
-        _, stages["collect"] = _timed(lambda: pipeline.collect(
-            store, domain, n=exp.n_trajectories, seeds=range(exp.runs), n_validation=exp.n_validation,
-            policy_seed=exp.policy_seed))
-        rows = store.datasets(role="train")
-        for w in exp.weightings:
-            _, stages[f"fit_{w}"] = _timed(lambda: pipeline.fit_models(store, rows, weighting=w, q=exp.q))
-        _, stages["evaluate"] = _timed(lambda: pipeline.evaluate_models(store, store.models()))
-        df, stages["report"] = _timed(lambda: table1_frame(store.evaluations_frame()))
-        total = time.perf_counter() - t_all
+    stages: dict[str, list[float]] = {}
+    totals = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory(prefix="gamps-bench-table1-") as home:
+            store = Store.open(f"sqlite:///{home}/gamps.db", home)
+            t_all = time.perf_counter()
+            _, t = _timed(lambda: pipeline.collect(store, domain, n=exp.n_trajectories, seeds=range(exp.runs),
+                                                   n_validation=exp.n_validation, policy_seed=exp.policy_seed))
+            stages.setdefault("collect", []).append(t)
+            rows = store.datasets(role="train")
+            for w in exp.weightings:
+                _, t = _timed(lambda: pipeline.fit_models(store, rows, weighting=w, q=exp.q))
+                stages.setdefault(f"fit {w}", []).append(t)
+            _, t = _timed(lambda: pipeline.evaluate_models(store, store.models()))
+            stages.setdefault("evaluate", []).append(t)
+            df, t = _timed(lambda: table1_frame(store.evaluations_frame()))
+            stages.setdefault("report", []).append(t)
+            totals.append(time.perf_counter() - t_all)
     cos = df[df.metric == "cosine_oracle"].set_index("method")["mean"].to_dict()
     return {"runs": exp.runs, "n_trajectories": exp.n_trajectories, "n_validation": exp.n_validation,
-            "stages_s": stages, "total_s": total, "cosine_oracle": cos}
+            "total_s": stats(totals), "stages_s": {k: stats(v) for k, v in stages.items()}, "cosine_oracle": cos}
 
 
-def bench_gamps_iteration(env: str = "gridworld", n: int = 1000, iterations: int = 30) -> dict[str, Any]:
-    """Wall time of one GAMPS iteration (one torch thread, as in runs)."""
-    import statistics
+# --------------------------------------------------------------------------- one iteration
 
+
+def bench_iteration(env: str = "gridworld", n: int = 1000, iterations: int = 30) -> dict[str, Any]:
+    """One GAMPS iteration, ours (``train.Loop.step``: evaluation, weights, fit, Q,
+    gradient, Adam step; one torch thread) and the numpy reference's
+    (:mod:`gamps_cli.bench_reference`: the same steps, the same data, its own Adam path,
+    which is ours to rounding), interleaved iteration by iteration. The first iteration
+    of each is a warm-up (imports, the minigolf fit's cold start), not counted. ``ratio``:
+    ours / reference, per iteration."""
+    import numpy as np
+
+    _one_torch_thread()
+    from gamps_cli import bench_reference as br
     from gamps_cli.domains import data_rng
     from gamps_cli.train import Loop, make_config
 
     domain = get_domain(env)
     batch = domain.collect(domain.behaviour_policy(0), n, data_rng(0, "train"))
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    cfg = make_config("gamps", env, n, iterations + 1)
+    loop = Loop(cfg, batch, 0)
+    if domain.discrete:
+        prob = br.gridworld_problem(domain, batch, loop.policy0, q=cfg.q, settings=loop.settings)
+        ref_iteration = lambda th, opt: br.gridworld_iteration(prob, th, opt)  # noqa: E731
+    else:
+        prob = br.minigolf_problem(domain, batch, q=cfg.q, settings=loop.settings)
+        rng = np.random.default_rng(0)
+        ref_iteration = lambda th, opt: br.minigolf_iteration(prob, th, opt, rng=rng)  # noqa: E731
+    theta = loop.policy0.theta.numpy().copy()
+    opt = br.Adam(prob.policy_lr, prob.policy_betas)
+    ours: dict[str, list[float]] = {}
+    ref: dict[str, list[float]] = {}
+    ratio = []
+    load0 = _load()
+    for k in range(iterations):
+        rec, _ = loop.step()
+        out = ref_iteration(theta, opt)
+        theta = out["theta"]
+        if k == 0:
+            continue
+        for d, times in ((ours, rec.times), (ref, out["times"])):
+            for name, v in times.items():
+                d.setdefault(name, []).append(v)
+        ratio.append(rec.times["total"] / out["times"]["total"])
+    drift = float(np.abs(theta - loop.theta.detach().numpy()).max())
+    return {"env": env, "n_trajectories": n, "transitions": batch.n_transitions, "iterations": iterations - 1,
+            "ours_ms": {k: stats(v, 1e3) for k, v in ours.items()},
+            "reference_ms": {k: stats(v, 1e3) for k, v in ref.items()},
+            "ratio": stats(ratio), "reference_theta_drift": drift, "load_before": load0, "load_after": _load()}
+
+
+# --------------------------------------------------------------------------- grids
+
+
+def bench_grid_cli(name: str = "figure2", workers: int = 2, repeats: int = 3) -> dict[str, Any]:
+    """A whole experiment grid through ``gamps --home H train --experiment NAME
+    --workers W`` on a fresh ``--home`` each repeat (data collection included), and where
+    the wall time went (:func:`grid_breakdown`, per repeat)."""
+    g = gamps_command()
+    walls, parts = [], []
+    load0 = _load()
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory(prefix=f"gamps-bench-{name}-") as home:
+            t_launch = time.time()
+            wall = run_timed(g + ["--home", home, "train", "--experiment", name, "--workers", str(workers)])
+            walls.append(wall)
+            parts.append(grid_breakdown(home, t_launch, wall, workers))
+    keys = [k for k in parts[0] if isinstance(parts[0][k], (int, float))]
+    return {"experiment": name, "workers": workers, "runs": parts[0]["runs"], "iterations": parts[0]["iteration_rows"],
+            "wall_s": stats(walls), "breakdown_s": {k: stats([p[k] for p in parts]) for k in keys},
+            "breakdown_per_repeat": parts, "load_before": load0, "load_after": _load()}
+
+
+def grid_breakdown(home: str, t_launch: float, wall: float, workers: int) -> dict[str, Any]:
+    """Where a grid's wall time went, from its finished store (every row is timestamped
+    when it is committed, every iteration records its phase times):
+
+    - ``to_first_dataset``: launch to the first dataset row -- interpreter, imports,
+      experiment and store set-up, and the first dataset's collection;
+    - ``planning``: first dataset row to the last run row -- every other dataset collected
+      and written (Parquet + row), every run row created (the parent, before any worker
+      starts);
+    - ``worker_startup``: for each of the first ``workers`` runs to store an iteration, its
+      first iteration's row minus the last run row minus that iteration's own phase time
+      (spawning a worker, its imports, the job sent; median and max over the workers);
+    - ``compute`` / ``evaluation``: the iterations' recorded phase times summed over every
+      run (weights, fit, Q, gradient, step / the policy's evaluation on the real env),
+      CPU-seconds of all workers together; ``*_per_worker`` divides by the workers;
+    - ``store_writes``: the parent's ``record_iteration`` calls (row + checkpoint, one
+      transaction each), estimated as the iteration rows x the median of the same writes
+      replayed on a fresh store (:func:`replay_writes`); the parent writes while the
+      workers compute, so this costs wall time only as far as it competes for the cores;
+    - ``teardown``: the last iteration row to the process's exit;
+    - ``other``: the rest of the wall time (pipes, checkpoint serialisation in the workers,
+      the parent's writes where they hold the workers up, the last runs' imbalance).
+    """
+    import sqlalchemy as sa
+
+    from gamps_cli.store import DatasetRow, IterationRow, RunRow, Store
+
+    store = Store.open(f"sqlite:///{home}/gamps.db", home)
+    with store.reading() as s:
+        ds = [_epoch(t) for t in s.scalars(sa.select(DatasetRow.created_at))]
+        run_t = [_epoch(t) for t in s.scalars(sa.select(RunRow.created_at))]
+        its = s.execute(sa.select(IterationRow.run_id, IterationRow.k, IterationRow.created_at, IterationRow.times)).all()
+        ck = [len(c) for c in s.scalars(sa.select(RunRow.checkpoint)) if c]
+    t_first_ds, t_last_run = min(ds), max(run_t)
+    t_its = [_epoch(r.created_at) for r in its]
+    firsts = sorted((_epoch(r.created_at), float((r.times or {}).get("total", 0.0))) for r in its if r.k == 0)[:workers]
+    worker_startup = [t - t_last_run - own for t, own in firsts]
+    compute = sum(float(r.times["total"]) - float(r.times.get("evaluate", 0.0)) for r in its if "total" in (r.times or {}))
+    evaluation = sum(float(r.times.get("evaluate", 0.0)) for r in its if r.times)
+    write = replay_writes(store, its, min(300, len(its)), checkpoint_bytes=int(statistics.median(ck)) if ck else 0)
+    store_writes = write["per_write_s"]["median"] * len(its)
+    out = {"runs": len(run_t), "iteration_rows": len(its), "datasets": len(ds), "wall": wall,
+           "to_first_dataset": t_first_ds - t_launch, "planning": t_last_run - t_first_ds,
+           "worker_startup_median": statistics.median(worker_startup), "worker_startup_max": max(worker_startup),
+           "compute": compute, "evaluation": evaluation,
+           "compute_per_worker": compute / workers, "evaluation_per_worker": evaluation / workers,
+           "store_writes": store_writes, "teardown": t_launch + wall - max(t_its),
+           "store_write_ms": 1e3 * write["per_write_s"]["median"], "checkpoint_bytes": write["checkpoint_bytes"]}
+    out["other"] = (wall - out["to_first_dataset"] - out["planning"] - out["worker_startup_max"]
+                    - out["compute_per_worker"] - out["evaluation_per_worker"] - out["teardown"])
+    return out
+
+
+def replay_writes(source, iteration_rows, n: int, checkpoint_bytes: int) -> dict[str, Any]:
+    """The parent's per-iteration write (``Store.record_iteration``: the iteration's row
+    and the run's checkpoint, one transaction), timed ``n`` times on a fresh SQLite store
+    with the phase times of real iteration rows and checkpoints of the real size."""
+    from gamps_cli.store import Store
+
+    with tempfile.TemporaryDirectory(prefix="gamps-bench-writes-") as home:
+        store = Store.open(f"sqlite:///{home}/gamps.db", home)
+        src = source.datasets(role="train")[0]
+        batch = source.load_dataset(src)
+        row, _ = store.get_or_add_dataset(batch, env_id=src.env_id, seed=src.seed, role="train",
+                                          policy_seed=src.policy_seed, config=src.config)
+        per_run = max(1, max(r.k for r in iteration_rows) + 1)
+        payload = os.urandom(checkpoint_bytes)
+        times, run_id = [], None
+        for j in range(n):
+            k = j % per_run
+            if k == 0:
+                run_id = store.get_or_add_run(algo="gamps", env_id=src.env_id, dataset_id=row.id, seed=j,
+                                              config={"bench": True}, config_hash=f"bench-{j}", experiment=None)[0].id
+            r = iteration_rows[j % len(iteration_rows)]
+            t0 = time.perf_counter()
+            store.record_iteration(run_id, k=k, ret=-1.0, grad_norm=1.0, ess=1.0, fit_loss=1.0, times=r.times or {},
+                                   iterations_done=k + 1, checkpoint=payload, metrics={})
+            times.append(time.perf_counter() - t0)
+    return {"per_write_s": stats(times), "checkpoint_bytes": checkpoint_bytes}
+
+
+# --------------------------------------------------------------------------- other modules' benches
+
+
+def bench_hooks(*, quick: bool, skip_cluster: bool, pg_url: str | None, writes: int) -> dict[str, Any]:
+    """The benches other modules provide, when they are installed: the Dask executor's
+    overhead on the figure2 grid (``gamps_cli.bench_cluster.bench_dask_overhead``) and the
+    store's write rate on PostgreSQL and SQLite (``gamps_cli.bench_store.bench_write_rate``)."""
+    out: dict[str, Any] = {}
+    if skip_cluster:
+        out["dask_overhead"] = {"status": "skipped (--skip-cluster)"}
+    else:
+        try:
+            from gamps_cli.bench_cluster import bench_dask_overhead
+        except ImportError as e:
+            out["dask_overhead"] = {"status": f"not available ({e})"}
+        else:
+            out["dask_overhead"] = bench_dask_overhead(quick)
     try:
-        loop = Loop(make_config("gamps", env, n, iterations), batch, 0)
-        loop.step()  # warm-up (imports, allocator)
-        times, phases = [], {}
-        for _ in range(iterations - 1):
-            rec, _ = loop.step()
-            times.append(rec.times["total"])
-            for k, v in rec.times.items():
-                phases.setdefault(k, []).append(v)
-    finally:
-        torch.set_num_threads(threads)
-    return {"env": env, "n_trajectories": n, "median_ms": 1e3 * statistics.median(times), "max_ms": 1e3 * max(times),
-            "phases_median_ms": {k: 1e3 * statistics.median(v) for k, v in phases.items()}}
+        from gamps_cli.bench_store import bench_write_rate
+    except ImportError as e:
+        out["store_write_rate"] = {"status": f"not available ({e})"}
+    else:
+        out["store_write_rate"] = bench_write_rate(pg_url, writes)
+    return out
+
+
+# --------------------------------------------------------------------------- swimmer
 
 
 def bench_swimmer_iteration(n: int = 100, iterations: int = 3) -> dict[str, Any]:
@@ -98,6 +433,7 @@ def bench_swimmer_iteration(n: int = 100, iterations: int = 3) -> dict[str, Any]
     slows this one down even at 100 % CPU, through the shared caches)."""
     import resource
 
+    torch = _one_torch_thread()
     from gamps_cli.domains import data_rng
     from gamps_cli.domains import swimmer_model as sm
     from gamps_cli.train import Loop, make_config
@@ -141,6 +477,8 @@ def _swimmer_rollout_parts(policy, model, batch, M: int, H: int, macs: int) -> d
     """Where the rollout phase's time goes, each part timed alone at the rollouts' chunk
     size and scaled to the whole phase: the up-front draws, the model's ``sample_next``
     (and its MLP's matrix products alone), the policy's ``sample_with``, the reward."""
+    import torch
+
     from gamps_cli.domains import swimmer_model as sm
 
     B = batch.n_transitions
@@ -205,134 +543,273 @@ def _swimmer_verdict(sw: dict[str, Any]) -> list[str]:
 
 def _swimmer_in_fresh_process() -> dict[str, Any]:
     """:func:`bench_swimmer_iteration` in a new interpreter, so that its peak memory is its own."""
-    code = "import json, torch; torch.set_num_threads(1); from gamps_cli.bench import bench_swimmer_iteration as b; print(json.dumps(b()))"
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    code = "import json; from gamps_cli.bench import bench_swimmer_iteration as b; print(json.dumps(b()))"
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, env=process_env())
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_grid(name: str = "figure2", workers: int = 2) -> dict[str, Any]:
-    """A whole experiment grid (e.g. figure2: 4 algorithms x 4 sizes x 20 seeds x 30
-    iterations) on a fresh store, data collection included."""
-    from gamps_cli.cli.train import experiment_specs
-    from gamps_cli.runner import execute, plan
 
-    exp = get_experiment(name)
-    specs = experiment_specs(exp)
-    with tempfile.TemporaryDirectory() as home:
-        store = Store.open(f"sqlite:///{home}/gamps.db", home)
-        t0 = time.perf_counter()
-        jobs, _ = plan(store, specs)
-        t_plan = time.perf_counter() - t0
-        execute(store, jobs, workers=workers)
-        total = time.perf_counter() - t0
-        per_algo = store.iterations_frame().groupby(["algo", "n_trajectories"])["time_total"].sum().to_dict()
-    return {"runs": len(specs), "workers": workers, "total_s": total, "plan_and_collect_s": t_plan,
-            "compute_s_by_algo_and_n": {f"{a}/N={n}": v for (a, n), v in per_algo.items()}}
+# --------------------------------------------------------------------------- the table
 
 
-def bench_table1_cli() -> dict[str, Any]:
-    """The same protocol through the `gamps` command line (process start-up included)."""
-    exe = [sys.executable, "-m", "gamps_cli"]
-    cmds = {
-        "collect": ["collect", "--experiment", "table1"],
-        "fit-model ml": ["fit-model", "--experiment", "table1", "--weighting", "ml"],
-        "fit-model gamps": ["fit-model", "--experiment", "table1", "--weighting", "gamps"],
-        "evaluate-gradient": ["evaluate-gradient", "--experiment", "table1"],
-        "report table1": ["report", "table1", "--experiment", "table1", "--format", "csv"],
-    }
-    times = {}
-    with tempfile.TemporaryDirectory() as home:
-        env = {**os.environ, "GAMPS_HOME": home}
-        env.pop("GAMPS_DB", None)
-        t_all = time.perf_counter()
-        for name, c in cmds.items():
-            t0 = time.perf_counter()
-            subprocess.run(exe + c, env=env, check=True, capture_output=True)
-            times[name] = time.perf_counter() - t0
-        total = time.perf_counter() - t_all
-    return {"commands_s": times, "total_s": total}
+def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per figure: its statistics, unit, target and relative figure. Relative:
+    an iteration against the numpy reference's (ours / reference, per iteration); a
+    process against a bare ``python -c "import torch"`` (the floor of every computing
+    command); an in-process protocol or a grid in units of the reference's iteration on
+    its env (its wall time / the reference iteration's median)."""
+    rows: list[dict[str, Any]] = []
+
+    def add(key, figure, unit, st, target=None, rel=None, rel_to="", ok=None):
+        if ok is None and target is not None:
+            ok = st["median"] < target
+        rows.append({"key": key, "figure": figure, "unit": unit, **st, "target": target, "relative": rel,
+                     "relative_to": rel_to, "ok": ok})
+
+    ref_ms = {}
+    for key, env in (("iteration_gridworld", "gridworld"), ("iteration_minigolf", "minigolf")):
+        if key in results:
+            ref_ms[env] = results[key]["reference_ms"]["total"]["median"]
+    su = results.get("startup")
+    if su:
+        s = su["seconds"]
+        torch_s = s['python -c "import torch"']["median"]
+        tgt = {"gamps --help": TARGETS["startup_help_s"], "gamps train --help": TARGETS["startup_command_help_s"],
+               "gamps ls runs": TARGETS["startup_ls_s"], "gamps ls experiments": TARGETS["startup_ls_s"],
+               "gamps report table1": TARGETS["startup_report_table1_s"]}
+        for name, st in s.items():
+            target = tgt.get(name)
+            ok = None
+            if name.startswith("gamps collect"):
+                target = torch_s + TARGETS["startup_compute_over_torch_s"]
+                ok = st["median"] - torch_s <= TARGETS["startup_compute_over_torch_s"]
+            add(f"startup:{name}", f"`{name}`", "s", st, target, st["median"] / torch_s, "import torch", ok)
+    if "table1_cli" in results:
+        c = results["table1_cli"]
+        torch_s = su["seconds"]['python -c "import torch"']["median"] if su else None
+        add("make_table1", "`make table1` (6 command lines, fresh --home)", "s", c["total_s"], TARGETS["make_table1_s"],
+            c["total_s"]["median"] / torch_s if torch_s else None, "import torch")
+    if "table1" in results:
+        t = results["table1"]
+        g = ref_ms.get("gridworld")
+        add("table1_in_process", "Table 1 protocol in process (10 x 1000 + 1000, both fits, all metrics)", "s",
+            t["total_s"], None, 1e3 * t["total_s"]["median"] / g if g else None, "ref. iterations (gridworld)")
+    for key, label, target in (("iteration_gridworld", "one GAMPS iteration, gridworld v1, N = 1000", "gamps_iteration_gridworld_n1000_ms"),
+                               ("iteration_minigolf", "one GAMPS iteration, minigolf, N = 50, M = 10, H = 20", "gamps_iteration_minigolf_n50_ms")):
+        if key in results:
+            it = results[key]
+            add(key, label, "ms", it["ours_ms"]["total"], TARGETS[target], it["ratio"]["median"], "x numpy reference")
+            add(f"{key}:reference", "  numpy reference of the same step", "ms", it["reference_ms"]["total"])
+    for key, label, env, target in (("figure2", "`figure2` grid (320 runs x 30 iterations, 2 workers, through the CLI)", "gridworld", "figure2_grid_s"),
+                                    ("figure3_minigolf", "`figure3-minigolf` grid (40 runs x 30 iterations, 2 workers)", "minigolf", "figure3_minigolf_grid_s")):
+        if key in results:
+            gr = results[key]
+            r = ref_ms.get(env)
+            add(key, label, "s", gr["wall_s"], TARGETS[target], 1e3 * gr["wall_s"]["median"] / r if r else None,
+                f"ref. iterations ({env})")
+    sw = results.get("swimmer")
+    if sw:
+        add("swimmer_iteration", "one GAMPS iteration, swimmer, N = 100 (slowest of the run's first ones)", "s",
+            stats([it["phases_s"]["total"] for it in sw["iterations"]]), None, None, "",
+            max(it["phases_s"]["total"] for it in sw["iterations"]) < TARGETS["swimmer_iteration_s"])
+        rows[-1]["target"] = TARGETS["swimmer_iteration_s"]
+        add("swimmer_rollout_gflops", "swimmer rollout phase (GFLOP/s, higher is better)", "GFLOP/s",
+            stats([it["rollout_gflops"] for it in sw["iterations"]]), None, None, "",
+            sw["min_rollout_gflops"] >= TARGETS["swimmer_rollout_min_gflops"])
+        rows[-1]["target"] = TARGETS["swimmer_rollout_min_gflops"]
+        add("swimmer_peak_memory", "swimmer iteration, peak memory", "GiB", stats([sw["peak_memory_gib"]]),
+            TARGETS["swimmer_peak_memory_gib"])
+    return rows
+
+
+def _fmt(x: float | None, unit: str) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    if unit == "ms":
+        return f"{x:.2f}" if x < 10 else f"{x:.1f}"
+    if unit == "s":
+        return f"{x:.3f}" if x < 1 else (f"{x:.2f}" if x < 10 else f"{x:.1f}")
+    return f"{x:.2f}" if x < 100 else f"{x:.0f}"
+
+
+def _spread(r: dict[str, Any]) -> str:
+    u = r["unit"]
+    if r["n"] <= 1:
+        return "n = 1"
+    return f"IQR {_fmt(r['q1'], u)}-{_fmt(r['q3'], u)}, range {_fmt(r['min'], u)}-{_fmt(r['max'], u)}, n = {r['n']}"
+
+
+def _relative(r: dict[str, Any]) -> str:
+    if r["relative"] is None:
+        return "-"
+    v = r["relative"]
+    if r["relative_to"].startswith("ref. iterations"):
+        return f"{v:.0f} {r['relative_to']}"
+    return f"{v:.2f} x {r['relative_to'].removeprefix('x ')}"
+
+
+def _target(r: dict[str, Any]) -> str:
+    if r["target"] is None:
+        return "-"
+    sign = ">=" if r["unit"] == "GFLOP/s" else "<"
+    mark = "" if r["ok"] is None else (" ok" if r["ok"] else " MISSED")
+    return f"{sign} {_fmt(r['target'], r['unit'])} {r['unit']}{mark}"
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    head = ("figure", "median", "spread", "target", "relative")
+    lines = [(r["figure"], f"{_fmt(r['median'], r['unit'])} {r['unit']}", _spread(r), _target(r), _relative(r)) for r in rows]
+    widths = [max(len(x[i]) for x in [head, *lines]) for i in range(5)]
+    for line in [head, tuple("-" * w for w in widths), *lines]:
+        print("  ".join(c.ljust(w) for c, w in zip(line, widths)).rstrip())
+
+
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    out = ["| figure | median | spread | target | relative |", "|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['figure'].strip()} | {_fmt(r['median'], r['unit'])} {r['unit']} | {_spread(r)} | {_target(r)} | {_relative(r)} |")
+    return "\n".join(out) + "\n"
+
+
+def print_details(results: dict[str, Any]) -> None:
+    """Phases, breakdowns and the other modules' figures, below the table."""
+    if "table1" in results:
+        t = results["table1"]["stages_s"]
+        print("Table 1 in process, stages (median s): " + ", ".join(f"{k} {v['median']:.3f}" for k, v in t.items()))
+    if "table1_cli" in results:
+        c = results["table1_cli"]["commands_s"]
+        print("make table1, per command line (median s): " + ", ".join(f"{k} {v['median']:.2f}" for k, v in c.items()))
+    for key in ("iteration_gridworld", "iteration_minigolf"):
+        if key in results:
+            it = results[key]
+            for who in ("ours", "reference"):
+                ph = it[f"{who}_ms"]
+                print(f"{it['env']} iteration phases, {who} (median ms): "
+                      + ", ".join(f"{k} {v['median']:.2f}" for k, v in ph.items() if k != "total"))
+            print(f"  ratio ours / reference per iteration: median {it['ratio']['median']:.3f} "
+                  f"(IQR {it['ratio']['q1']:.3f}-{it['ratio']['q3']:.3f}); load average {it['load_before']:.1f} -> "
+                  f"{it['load_after']:.1f}")
+    for key in ("figure2", "figure3_minigolf"):
+        if key in results:
+            b = results[key]["breakdown_s"]
+            m = {k: v["median"] for k, v in b.items()}
+            print(f"{results[key]['experiment']}: wall {m['wall']:.1f} s = to first dataset {m['to_first_dataset']:.2f} "
+                  f"+ planning {m['planning']:.2f} (collect + store {m['datasets']:.0f} datasets, {m['runs']:.0f} runs) "
+                  f"+ worker start-up {m['worker_startup_max']:.2f} (median of the workers {m['worker_startup_median']:.2f}) "
+                  f"+ compute {m['compute_per_worker']:.1f} + evaluation {m['evaluation_per_worker']:.1f} "
+                  f"(per worker: {m['compute']:.1f} + {m['evaluation']:.1f} CPU-s in all) + teardown {m['teardown']:.2f} "
+                  f"+ other {m['other']:.1f}; the parent's store writes {m['store_writes']:.1f} s "
+                  f"({m['iteration_rows']:.0f} rows x {m['store_write_ms']:.2f} ms, checkpoints of "
+                  f"{m['checkpoint_bytes']:.0f} B), concurrent with the workers (medians of {b['wall']['n']} runs)")
+    sw = results.get("swimmer")
+    if sw:
+        for k, r in enumerate(sw["iterations"]):
+            print(f"swimmer iteration {k}: {r['phases_s']['total']:.2f} s = fit {r['phases_s']['fit']:.2f} s "
+                  f"({r['fit_epochs']} epochs, {r['fit_us_per_step']:.0f} us/step) + Q {r['phases_s']['q']:.2f} s "
+                  f"({r['rollout_gflops']:.1f} GFLOP/s) + rest "
+                  f"{r['phases_s']['total'] - r['phases_s']['fit'] - r['phases_s']['q']:.2f} s; CPU "
+                  f"{100 * r['cpu_s'] / r['phases_s']['total']:.0f} % of the wall time")
+        for line in _swimmer_verdict(sw):
+            print(f"  MISSED: {line}")
+    for name, d in results.get("other_benches", {}).items():
+        flat = _flatten(d)
+        print(f"{name}: " + ("; ".join(f"{k} = {v}" for k, v in flat.items()) if flat else "-"))
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix or "value": round(d, 4) if isinstance(d, float) else d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+# --------------------------------------------------------------------------- main
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", default="gamps-results/bench.json", help="where to save the JSON figures")
-    ap.add_argument("--skip-cli", action="store_true", help="skip the command-line timing")
-    ap.add_argument("--quick", action="store_true", help="skip the long grids (figure2)")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="gamps-results/bench.json", help="where to save the JSON figures (and .md, the table)")
+    ap.add_argument("--skip-cli", action="store_true", help="skip everything that starts gamps processes (start-up, make table1, the grids)")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats; no grids, no swimmer")
+    ap.add_argument("--skip-cluster", action="store_true", help="skip the Dask executor bench (gamps_cli.bench_cluster)")
     ap.add_argument("--swimmer", action=argparse.BooleanOptionalAction, default=None,
-                    help="one swimmer GAMPS iteration at N = 100 (~20 s with data collection; default: on, off with --quick)")
+                    help="swimmer GAMPS iterations at N = 100 (~30 s; default: on, off with --quick)")
+    ap.add_argument("--repeats", type=int, default=None, help="repeats of the long figures (default 3, 1 with --quick)")
+    ap.add_argument("--pg-url", default=os.environ.get("GAMPS_BENCH_PG_URL"),
+                    help="PostgreSQL URL for the store write-rate bench (default: $GAMPS_BENCH_PG_URL; none: SQLite only)")
+    ap.add_argument("--only", default=None,
+                    help="comma-separated sections to run, whatever the other options: startup, iteration_gridworld, "
+                         "iteration_minigolf, table1, table1_cli, figure2, figure3_minigolf, swimmer, other_benches")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)  # as the CLI does (see gamps_cli.cli.common.torch_threads)
+    quick = args.quick
+    if args.repeats is not None and args.repeats < 1:
+        ap.error(f"--repeats must be a positive integer, got {args.repeats}")
+    reps = args.repeats if args.repeats is not None else (1 if quick else 3)
+    _one_torch_thread()
+    from gamps_cli.store import code_version, package_versions
+
+    started = dt.datetime.now(dt.timezone.utc)
     results: dict[str, Any] = {
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
+        "started": started.isoformat(timespec="seconds"),
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform(),
+                    "load_average": list(os.getloadavg())},
         "code_version": code_version(), "packages": package_versions(), "targets": TARGETS,
+        "options": {"quick": quick, "skip_cli": args.skip_cli, "repeats": reps},
     }
-    results["table1"] = bench_table1()
-    if not args.skip_cli:
-        results["table1_cli"] = bench_table1_cli()
-    results["gamps_iteration"] = bench_gamps_iteration("gridworld", 1000)
-    results["gamps_iteration_minigolf"] = bench_gamps_iteration("minigolf", 50)
-    if args.swimmer if args.swimmer is not None else not args.quick:
-        results["swimmer_iteration"] = _swimmer_in_fresh_process()
-    if not args.quick:
-        results["figure2"] = bench_grid("figure2")
-        results["figure3_minigolf"] = bench_grid("figure3-minigolf")
-    t1 = results["table1"]
-    print(f"Table 1 protocol ({t1['runs']} runs x {t1['n_trajectories']}+{t1['n_validation']} trajectories, in process): "
-          f"{t1['total_s']:.2f} s (target < {TARGETS['table1_total_s']:.0f} s)")
-    for k, v in t1["stages_s"].items():
-        print(f"  {k:<12} {v:7.3f} s")
-    if "table1_cli" in results:
-        c = results["table1_cli"]
-        print(f"Table 1 through the CLI (5 commands, process start-up included): {c['total_s']:.2f} s")
-        for k, v in c["commands_s"].items():
-            print(f"  {k:<20} {v:7.3f} s")
-    it = results["gamps_iteration"]
-    print(f"One GAMPS iteration, gridworld N = {it['n_trajectories']}: median {it['median_ms']:.1f} ms "
-          f"(target < {TARGETS['gamps_iteration_gridworld_n1000_ms']:.0f} ms); phases "
-          + ", ".join(f"{k} {v:.1f}" for k, v in it["phases_median_ms"].items() if k != "total"))
-    mg = results["gamps_iteration_minigolf"]
-    print(f"One GAMPS iteration, minigolf N = {mg['n_trajectories']} (M = 10, H = 20): median {mg['median_ms']:.1f} ms "
-          f"(target < {TARGETS['gamps_iteration_minigolf_n50_ms']:.0f} ms); phases "
-          + ", ".join(f"{k} {v:.1f}" for k, v in mg["phases_median_ms"].items() if k != "total"))
-    ok = (t1["total_s"] < TARGETS["table1_total_s"] and it["median_ms"] < TARGETS["gamps_iteration_gridworld_n1000_ms"]
-          and mg["median_ms"] < TARGETS["gamps_iteration_minigolf_n50_ms"])
-    if "swimmer_iteration" in results:
-        sw = results["swimmer_iteration"]
-        print(f"GAMPS iterations, swimmer N = {sw['n_trajectories']} x H = 100 ({sw['transitions']} transitions; "
-              f"Q from M = {sw['rollouts']} x {sw['rollout_horizon']} steps), target < "
-              f"{TARGETS['swimmer_iteration_s']:.0f} s, rollouts >= {TARGETS['swimmer_rollout_min_gflops']:.0f} GFLOP/s:")
-        for k, r in enumerate(sw["iterations"]):
-            print(f"  iteration {k}: {r['phases_s']['total']:.2f} s = fit {r['phases_s']['fit']:.2f} s "
-                  f"({r['fit_epochs']} epochs, {r['fit_us_per_step']:.0f} us/step) + Q {r['phases_s']['q']:.2f} s "
-                  f"({r['rollout_gflops']:.1f} GFLOP/s) + rest "
-                  f"{r['phases_s']['total'] - r['phases_s']['fit'] - r['phases_s']['q']:.2f} s "
-                  f"(of which real-env evaluation {r['phases_s']['evaluate']:.2f} s); CPU time "
-                  f"{r['cpu_s']:.2f} s ({100 * r['cpu_s'] / r['phases_s']['total']:.0f} % of the wall time)")
-        p = sw["rollout_parts_s"]
-        print(f"  rollout phase, parts timed alone: draws {p['draws']:.2f} s, model {p['model_sample_next']:.2f} s "
-              f"(products alone {p['model_matrix_products_only']:.2f} s, {p['mlp_gflops_matrix_products_only']:.0f} GFLOP/s), "
-              f"policy {p['policy_sample_with']:.2f} s, reward {p['reward']:.2f} s")
-        print(f"  peak memory of the process (target < {TARGETS['swimmer_peak_memory_gib']:.0f} GiB): "
-              f"{sw['peak_memory_gib']:.2f} GiB")
-        misses = _swimmer_verdict(sw)
-        for line in misses:
-            print(f"  MISSED: {line}")
-        ok = ok and not misses
-    if "figure2" in results:
-        f2 = results["figure2"]
-        print(f"figure2 grid ({f2['runs']} runs x 30 iterations, {f2['workers']} workers): {f2['total_s']:.1f} s "
-              f"(target < {TARGETS['figure2_grid_s']:.0f} s)")
-        f3 = results["figure3_minigolf"]
-        print(f"figure3-minigolf grid ({f3['runs']} runs x 30 iterations, {f3['workers']} workers): {f3['total_s']:.1f} s "
-              f"(target < {TARGETS['figure3_minigolf_grid_s']:.0f} s)")
-        ok = ok and f2["total_s"] < TARGETS["figure2_grid_s"] and f3["total_s"] < TARGETS["figure3_minigolf_grid_s"]
+    every: dict[str, Callable[[], Any]] = {
+        "startup": lambda: bench_startup(3 if quick else 10),
+        "iteration_gridworld": lambda: bench_iteration("gridworld", 1000, 16 if quick else 31),
+        "iteration_minigolf": lambda: bench_iteration("minigolf", 50, 16 if quick else 31),
+        "table1": lambda: bench_table1(reps),
+        "table1_cli": lambda: bench_table1_cli(reps),
+        "figure2": lambda: bench_grid_cli("figure2", 2, reps),
+        "figure3_minigolf": lambda: bench_grid_cli("figure3-minigolf", 2, reps),
+        "swimmer": _swimmer_in_fresh_process,
+        "other_benches": lambda: bench_hooks(quick=quick, skip_cluster=args.skip_cluster, pg_url=args.pg_url,
+                                             writes=200 if quick else 2000),
+    }
+    cli = {"startup", "table1_cli", "figure2", "figure3_minigolf"}
+    if args.only:
+        wanted = {x.strip() for x in args.only.split(",")}
+        if wanted - set(every):
+            ap.error(f"unknown section(s) {', '.join(sorted(wanted - set(every)))} in --only: use {', '.join(every)}")
+    else:
+        wanted = set(every) - (cli if args.skip_cli else set()) - ({"figure2", "figure3_minigolf"} if quick else set())
+        if not (args.swimmer if args.swimmer is not None else not quick):
+            wanted.discard("swimmer")
+    stages = [(k, fn) for k, fn in every.items() if k in wanted]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
-    print(f"saved {out}")
-    if not ok:
-        print("a target was missed")
-    return 0 if ok else 1
+    for name, fn in stages:
+        t0 = time.perf_counter()
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        try:
+            results[name] = fn()
+        except Exception as e:  # one failed section does not lose the others
+            results[name] = {"error": f"{type(e).__name__}: {e}"}
+            print(f"[bench] {name} failed: {type(e).__name__}: {e}", file=sys.stderr)
+        print(f"[bench] {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        out.write_text(json.dumps(results, indent=2, default=str))  # what is measured so far survives a stop
+    ok_results = {k: v for k, v in results.items() if not (isinstance(v, dict) and "error" in v)}
+    rows = figures(ok_results)
+    results["figures"] = rows
+    results["seconds"] = (dt.datetime.now(dt.timezone.utc) - started).total_seconds()
+    print(f"gamps bench, {results['started']} ({results['seconds']:.0f} s), {platform.node()}, "
+          f"{os.cpu_count()} CPUs, load average at the start {results['machine']['load_average'][0]:.1f}")
+    print_table(rows)
+    print_details(ok_results)
+    out.write_text(json.dumps(results, indent=2, default=str))
+    out.with_suffix(".md").write_text(markdown_table(rows))
+    print(f"saved {out} and {out.with_suffix('.md')}")
+    errors = [k for k, v in results.items() if isinstance(v, dict) and "error" in v]
+    for k in errors:
+        print(f"section {k} failed: {results[k]['error']}")
+    missed = [r["figure"].strip() for r in rows if r["ok"] is False]
+    if missed:
+        print("targets missed: " + "; ".join(missed))
+    return 0 if not missed and not errors else 1
 
 
 if __name__ == "__main__":

@@ -423,15 +423,15 @@ def minigolf_q(prob: MinigolfProblem, params: np.ndarray, theta: np.ndarray, *, 
     std = math.exp(theta[-1])
     ret = np.zeros((B, M))
     alive = np.ones((B, M), dtype=bool)
-    for h in range(H):
-        zin = _model_inputs(x, a)
-        with np.errstate(over="ignore", invalid="ignore"):  # sigma overflows far past the hole, in ended rollouts
+    with np.errstate(over="ignore", invalid="ignore"):  # sigma can overflow far past the hole, in ended rollouts
+        for h in range(H):
+            zin = _model_inputs(x, a)
             x_next = x - np.maximum(zin @ params[:3] + np.exp(zin @ params[3:]) * z_model[h], 0.0)
-        r, term = _golf_outcome(x_next)
-        ret += np.where(alive, prob.gamma**h * r, 0.0)
-        alive &= ~term
-        x = x_next
-        a = _policy_mean(prob, theta, x) + std * z_pol[h]
+            r, term = _golf_outcome(x_next)
+            ret += np.where(alive, prob.gamma**h * r, 0.0)
+            alive &= ~term
+            x = x_next
+            a = _policy_mean(prob, theta, x) + std * z_pol[h]
     return ret.mean(-1)
 
 
