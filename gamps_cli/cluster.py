@@ -41,7 +41,9 @@ EXECUTORS = ("local", "dask")
 CHUNK_SECONDS = 2.0
 """Work per task of a run: a lost worker loses at most this much; a first SIGINT waits
 for it (then the runs are interrupted)."""
-CONNECT_TIMEOUT = 10.0
+STOP_GRACE = 10.0
+"""Seconds (beyond a chunk's) that a first SIGINT/SIGTERM waits for the chunks under way."""
+CONNECT_TIMEOUT = 5.0
 """Seconds to reach a scheduler given by address."""
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 """The environment of the LocalCluster's worker processes (one thread, as everywhere)."""
@@ -78,7 +80,8 @@ def dask_client(scheduler: str | None, workers: int | None = None) -> Iterator[A
     if scheduler is None:
         n = workers or os.cpu_count() or 1
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR, env=dict(WORKER_ENV))
+                               dashboard_address=None, silence_logs=logging.ERROR, env=dict(WORKER_ENV),
+                               preload=["gamps_cli.cluster"])  # runs dask_setup in each worker
         client = Client(cluster)
     else:
         try:
@@ -97,6 +100,31 @@ def dask_client(scheduler: str | None, workers: int | None = None) -> Iterator[A
         finally:
             if cluster is not None:
                 cluster.close()
+
+
+@contextmanager
+def local_cluster(executor: str, scheduler: str | None, workers: int | None) -> Iterator[str | None]:
+    """The scheduler address to use for several stage calls in a row: ``scheduler`` as
+    given, or (dask without one, ``workers != 0``) that of a LocalCluster started here for
+    all of them and closed on exit; None for the local executor."""
+    if executor != "dask" or scheduler is not None or workers == 0:
+        yield scheduler
+        return
+    with dask_client(None, workers) as client:
+        yield client.scheduler.address
+
+
+def dask_setup(worker) -> None:
+    """Preload of the LocalCluster's workers: they leave SIGINT (a Ctrl-C reaches the whole
+    process group) to the driver, which stops the sweep at a chunk boundary and closes
+    them; and they die with the driver, even when it is killed with SIGKILL (their parent
+    is the driver, whose nannies started them)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from gamps_cli.runner import _die_with_parent
+
+    _die_with_parent(os.getppid())
 
 
 def _slots(client) -> int:
@@ -253,7 +281,12 @@ def execute_runs(store, jobs: list, *, workers: int | None, scheduler: str | Non
             f.add_done_callback(done.put)
 
         slots, checked = _slots(client), time.monotonic()
+        deadline = None
         while pending or inflight:
+            if stop.requested and deadline is None:  # the chunks under way have this long to arrive
+                deadline = time.monotonic() + STOP_GRACE + seconds
+            if deadline is not None and time.monotonic() > deadline:
+                break
             if not stop.requested:
                 if time.monotonic() - checked > 2.0:
                     slots, checked = _slots(client), time.monotonic()
@@ -317,9 +350,14 @@ def map_ordered(fn: Callable, items: Iterable, *, executor: str = "local", sched
     if not items:
         return
     with dask_client(scheduler, workers) as client:
-        futures = [client.submit(fn, it, pure=False, retries=0, key=f"gamps-{fn.__name__}-{i}-{time.time_ns()}")
-                   for i, it in enumerate(items)]
+        futures = [client.submit(_in_worker, fn, it, pure=False, retries=0,
+                                 key=f"gamps-{fn.__name__}-{i}-{time.time_ns()}") for i, it in enumerate(items)]
         for i in range(len(futures)):
             f = futures[i]
             futures[i] = None  # released once read
             yield f.result()  # a task's exception is raised here, as it would be locally
+
+
+def _in_worker(fn: Callable, item: Any) -> Any:
+    _one_thread()
+    return fn(item)

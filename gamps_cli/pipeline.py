@@ -1,12 +1,19 @@
 """The stages as library functions: each reads its inputs from the store and writes its
 outputs to it. Without explicit ids a stage takes everything the previous stage made
-that it has not processed yet, so a second call does nothing new."""
+that it has not processed yet, so a second call does nothing new.
+
+Each stage decides here what is to be made, computes it through
+:func:`gamps_cli.cluster.map_ordered` (here, or with ``executor="dask"`` as tasks on a
+Dask cluster that read their inputs from the artifact directory) and writes the rows
+here, in input order: the same rows, ids and files for either executor."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterable
 
+from gamps_cli.cluster import ArtifactFiles, Ref, map_ordered
 from gamps_cli.domains import Domain, check_positive, data_rng, get_domain
 from gamps_cli.errors import InvalidValueError, MismatchError
 from gamps_cli.train import iteration_generator
@@ -36,37 +43,77 @@ class Made:
 
 def collect(
     store: Store, domain: Domain, *, n: int, seeds: Iterable[int], n_validation: int, policy_seed: int = 0,
-    advance: Progress = _noop,
+    advance: Progress = _noop, executor: str = "local", scheduler: str | None = None, workers: int | None = None,
 ) -> list[Made]:
-    """Training (and validation) datasets of ``domain`` for every seed; existing ones are reused."""
+    """Training (and validation) datasets of ``domain`` for every seed; existing ones are
+    reused. With ``executor="dask"`` the trajectories are collected by tasks on a Dask
+    cluster (:func:`gamps_cli.cluster.map_ordered`) and written here, in seed order."""
     check_positive("--n", n)
     if n_validation < 0:
         raise InvalidValueError(f"--validation must be >= 0, got {n_validation}")
-    policy = domain.behaviour_policy(policy_seed)
-    out: list[Made] = []
+    seeds = list(seeds)
     for seed in seeds:
         if seed < 0:
             raise InvalidValueError(f"--seed must be >= 0, got {seed}")
-        train = _collect_one(store, domain, policy, n, seed, "train", policy_seed, None, out)
+    policy = domain.behaviour_policy(policy_seed)
+    roles = [r for r in ("train", "validation") if r == "train" or n_validation]
+    sizes = {"train": n, "validation": n_validation}
+    tasks = [CollectTask(domain.name, policy_seed, seed, tuple((r, sizes[r]) for r in roles
+                                                              if _needs_collect(store, domain, sizes, seed, r, policy_seed)))
+             for seed in seeds]
+    made = map_ordered(collect_task, [t for t in tasks if t.roles], executor=executor, scheduler=scheduler,
+                       workers=workers)
+    out: list[Made] = []
+    for t in tasks:
+        batches = next(made) if t.roles else {}
+        train = _collect_one(store, domain, policy, n, t.seed, "train", policy_seed, None, out, batches.get("train"))
         if n_validation:
-            _collect_one(store, domain, policy, n_validation, seed, "validation", policy_seed, train.id, out)
-        advance(f"seed {seed}")
+            _collect_one(store, domain, policy, n_validation, t.seed, "validation", policy_seed, train.id, out,
+                         batches.get("validation"))
+        advance(f"seed {t.seed}")
     return out
 
 
-def _collect_one(store, domain, policy, n, seed, role, policy_seed, train_id, out) -> DatasetRow:
+@dataclass(frozen=True)
+class CollectTask:
+    env: str
+    policy_seed: int
+    seed: int
+    roles: tuple[tuple[str, int], ...]
+    """(role, number of trajectories) to collect."""
+
+
+def collect_task(t: CollectTask) -> dict:
+    """The batches of a seed's datasets (a function of the seed and role only)."""
+    domain = get_domain(t.env)
+    policy = domain.behaviour_policy(t.policy_seed)
+    return {role: domain.collect(policy, n, data_rng(t.seed, role)) for role, n in t.roles}
+
+
+def _needs_collect(store: Store, domain: Domain, sizes: dict, seed: int, role: str, policy_seed: int) -> bool:
+    """Whether the dataset is missing (a validation set: or its training set) or its file is."""
+    train = store.find_dataset(domain.env_id, sizes["train"], seed, "train", policy_seed)
+    if role == "train" or train is None:
+        return train is None or not store.artifact_ok(train)
+    row = store.find_dataset(domain.env_id, sizes[role], seed, role, policy_seed, train.id)
+    return row is None or not store.artifact_ok(row)
+
+
+def _collect_one(store, domain, policy, n, seed, role, policy_seed, train_id, out, batch=None) -> DatasetRow:
+    def make():
+        return batch if batch is not None else domain.collect(policy, n, data_rng(seed, role))
+
     row = store.find_dataset(domain.env_id, n, seed, role, policy_seed, train_id)
     created = row is None
     if not created and not store.artifact_ok(row):
         # The file is missing or corrupt: the data are a function of the seed, so make them again.
-        store.restore_artifact(row, store.dataset_bytes(domain.collect(policy, n, data_rng(seed, role))))
+        store.restore_artifact(row, store.dataset_bytes(make()))
     if created:
-        batch = domain.collect(policy, n, data_rng(seed, role))
         config = {"env": domain.env_id, "n": n, "seed": seed, "role": role, "policy_seed": policy_seed,
                   "behaviour_policy": "default", "horizon": domain.horizon}
         # created is False when another process stored the same dataset meanwhile (its rows are equal)
-        row, created = store.get_or_add_dataset(batch, env_id=domain.env_id, seed=seed, role=role, policy_seed=policy_seed,
-                                                train_id=train_id, config=config)
+        row, created = store.get_or_add_dataset(make(), env_id=domain.env_id, seed=seed, role=role,
+                                                policy_seed=policy_seed, train_id=train_id, config=config)
     out.append(Made("dataset", row.id, created, {"env": row.env_id, "role": role, "seed": seed,
                                                   "n_trajectories": row.n_trajectories, "n_transitions": row.n_transitions}))
     return row
@@ -88,38 +135,69 @@ def select_datasets(store: Store, ids: list[int] | None, env: str | None = None)
 
 def fit_models(
     store: Store, datasets: list[DatasetRow], *, weighting: str, q: float, settings: dict | None = None,
-    advance: Progress = _noop,
+    advance: Progress = _noop, executor: str = "local", scheduler: str | None = None, workers: int | None = None,
 ) -> list[Made]:
     """Fit one model per dataset at the behaviour policy (rho = 1); existing fits (same
-    weighting, q and model-fit settings, e.g. ``model_fit = "adam"``) are reused."""
+    weighting, q and model-fit settings, e.g. ``model_fit = "adam"``) are reused. With
+    ``executor="dask"`` the fits run as tasks on a Dask cluster (workers read the datasets
+    from the artifact directory) and are written here, in dataset order."""
     check_weighting(weighting)
-    out: list[Made] = []
+    home = _home(store)
+    plan: list[tuple[DatasetRow, dict, ModelRow | None]] = []
     for ds in datasets:
-        domain = get_domain(ds.env_id)
-        fit_settings = domain.model_settings(settings)
+        fit_settings = get_domain(ds.env_id).model_settings(settings)
         row = store.find_model(ds.id, weighting, q, fit_settings)
-        created = row is None
-        if not created and not store.artifact_ok(row):
+        if row is not None and not store.artifact_ok(row):
             store.delete_model(row.id, missing_ok=True)  # its file is missing or corrupt: fit it again
-            row, created = None, True
+            row = None
+        plan.append((ds, fit_settings, row))
+    tasks = [FitTask(home, Ref.of(ds), ds.policy_seed, weighting, q, dict(settings or {})) for ds, _, row in plan
+             if row is None]
+    fits = map_ordered(fit_task, tasks, executor=executor, scheduler=scheduler, workers=workers)
+    out: list[Made] = []
+    for ds, fit_settings, row in plan:
+        created = row is None
         if created:
-            batch = store.load_dataset(ds)
-            policy = domain.behaviour_policy(ds.policy_seed)
-            w = transition_weights(weighting, policy, batch, domain.gamma, q)
-            model = domain.make_model(settings)
-            fit = model.fit(batch, w)
-            optimiser = (("em+slsqp" if model.fit_method == "exact" else "adam") if isinstance(model, GridworldEffectModel)
-                         else "adam+lbfgs")
+            fit = next(fits)
             config = {"weighting": weighting, "q": q, "policy": "behaviour", "policy_seed": ds.policy_seed,
-                      "optimiser": optimiser, "converged": fit.converged, **fit_settings}
+                      "optimiser": fit["optimiser"], "converged": fit["converged"], **fit_settings}
             # created is False when another process stored this fit meanwhile
-            row, created = store.get_or_add_model(dataset=ds, kind=model.kind, weighting=weighting, q=q,
-                                                  state=model.state_dict(), fit_loss=fit.loss,
-                                                  fit_iterations=fit.iterations, config=config, fit_settings=fit_settings)
+            row, created = store.get_or_add_model(dataset=ds, kind=fit["kind"], weighting=weighting, q=q,
+                                                  state=fit["state"], fit_loss=fit["loss"],
+                                                  fit_iterations=fit["iterations"], config=config,
+                                                  fit_settings=fit_settings)
         out.append(Made("model", row.id, created, {"dataset_id": ds.id, "weighting": weighting, "q": q,
                                                     "fit_loss": row.fit_loss}))
         advance(f"dataset {ds.id}")
     return out
+
+
+@dataclass(frozen=True)
+class FitTask:
+    home: str
+    dataset: Ref
+    policy_seed: int
+    weighting: str
+    q: float
+    settings: dict
+
+
+def fit_task(t: FitTask) -> dict:
+    """A model fitted on a dataset (read from the artifact directory) at the behaviour policy."""
+    domain = get_domain(t.dataset.env_id)
+    batch = ArtifactFiles(t.home).load_dataset(t.dataset)
+    policy = domain.behaviour_policy(t.policy_seed)
+    w = transition_weights(t.weighting, policy, batch, domain.gamma, t.q)
+    model = domain.make_model(t.settings)
+    fit = model.fit(batch, w)
+    optimiser = (("em+slsqp" if model.fit_method == "exact" else "adam") if isinstance(model, GridworldEffectModel)
+                 else "adam+lbfgs")
+    return {"kind": model.kind, "state": model.state_dict(), "loss": fit.loss, "iterations": fit.iterations,
+            "converged": fit.converged, "optimiser": optimiser}
+
+
+def _home(store: Store) -> str:
+    return str(Path(store.home).resolve())
 
 
 def select_models(store: Store, ids: list[int] | None) -> list[ModelRow]:
@@ -129,31 +207,59 @@ def select_models(store: Store, ids: list[int] | None) -> list[ModelRow]:
 
 
 def evaluate_models(store: Store, models: list[ModelRow], *, force: bool = False, settings: dict | None = None,
-                    advance: Progress = _noop) -> list[Made]:
+                    advance: Progress = _noop, executor: str = "local", scheduler: str | None = None,
+                    workers: int | None = None) -> list[Made]:
     """Table 1 metrics for each model (reused when already evaluated, unless ``force``);
-    ``settings`` override the domain's evaluation settings (e.g. ``oracle_transitions``)."""
-    out: list[Made] = []
+    ``settings`` override the domain's evaluation settings (e.g. ``oracle_transitions``).
+    With ``executor="dask"`` the evaluations run as tasks on a Dask cluster and are
+    written here, in model order."""
+    home = _home(store)
+    plan: list[tuple[ModelRow, EvaluationRow | None, EvaluateTask | None]] = []
     for mo in models:
         ev = None if force else store.evaluation_for(mo.id)
+        task = None
+        if ev is None:
+            ds = store.get_dataset(mo.dataset_id)
+            val_row = store.validation_for(ds.id)
+            task = EvaluateTask(home, Ref.of(mo), dict(mo.config), mo.q, Ref.of(ds), ds.seed, ds.policy_seed,
+                                Ref.of(val_row) if val_row else None, dict(settings or {}))
+        plan.append((mo, ev, task))
+    done = map_ordered(evaluate_task, [t for _, _, t in plan if t is not None], executor=executor, scheduler=scheduler,
+                       workers=workers)
+    out: list[Made] = []
+    for mo, ev, task in plan:
         created = ev is None
         if created:
-            ev = _evaluate_one(store, mo, settings or {})
+            metrics, about = next(done)
+            val_id = task.validation.id if task.validation else None
+            config = {"policy": "behaviour", "policy_seed": task.policy_seed, "validation": val_id, **about}
+            ev = store.add_evaluation(model=mo, validation_id=val_id, metrics=metrics, config=config)
         out.append(Made("evaluation", ev.id, created, {"model_id": mo.id, "weighting": mo.weighting, **ev.metrics}))
         advance(f"model {mo.id}")
     return out
 
 
-def _evaluate_one(store: Store, mo: ModelRow, settings: dict) -> EvaluationRow:
-    domain = get_domain(mo.env_id)
-    ds = store.get_dataset(mo.dataset_id)
-    model = domain.make_model(mo.config)
-    model.load_state_dict(store.load_model_state(mo))
-    train = store.load_dataset(ds)
-    val_row = store.validation_for(ds.id)
-    validation = store.load_dataset(val_row) if val_row else None
-    policy = domain.behaviour_policy(ds.policy_seed)
-    metrics, about = domain.evaluation_metrics(policy, model, train, validation, q=mo.q,
-                                               generator=iteration_generator(ds.seed, 0, 2), settings=settings)
-    config = {"policy": "behaviour", "policy_seed": ds.policy_seed, "validation": val_row.id if val_row else None,
-              **about}
-    return store.add_evaluation(model=mo, validation_id=val_row.id if val_row else None, metrics=metrics, config=config)
+@dataclass(frozen=True)
+class EvaluateTask:
+    home: str
+    model: Ref
+    model_config: dict
+    q: float
+    dataset: Ref
+    seed: int
+    policy_seed: int
+    validation: Ref | None
+    settings: dict
+
+
+def evaluate_task(t: EvaluateTask) -> tuple[dict, dict]:
+    """A model's metrics and what they were computed with (its files read from the artifact directory)."""
+    files = ArtifactFiles(t.home)
+    domain = get_domain(t.model.env_id)
+    model = domain.make_model(t.model_config)
+    model.load_state_dict(files.load_model_state(t.model))
+    train = files.load_dataset(t.dataset)
+    validation = files.load_dataset(t.validation) if t.validation else None
+    policy = domain.behaviour_policy(t.policy_seed)
+    return domain.evaluation_metrics(policy, model, train, validation, q=t.q,
+                                     generator=iteration_generator(t.seed, 0, 2), settings=t.settings)

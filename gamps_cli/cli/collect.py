@@ -8,6 +8,7 @@ import typer
 
 from gamps_cli import validate
 from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress, torch_threads
+from gamps_cli.cli.train import check_stage_executor
 from gamps_cli.config import get_experiment
 from gamps_cli.errors import InvalidValueError
 from gamps_cli.names import DOMAIN_NAMES
@@ -23,6 +24,9 @@ def collect(
     validation: Annotated[Optional[int], typer.Option("--validation", help="Held-out trajectories per seed, from an independent stream (default: same as --n on the gridworld, 0 elsewhere; 0 skips).")] = None,
     policy_seed: Annotated[Optional[int], typer.Option("--policy-seed", help="Seed of the behaviour policy's random part.")] = None,
     experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Take env, n, runs, validation and policy seed from this experiments.toml entry.")] = None,
+    executor: Annotated[str, typer.Option("--executor", help="local (here, one at a time) or dask (tasks on a Dask cluster: --scheduler, else a local one).")] = "local",
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="With --executor dask: the address of a running Dask scheduler, e.g. tcp://HOST:8786 (default: start a local cluster).")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", help="With --executor dask and no --scheduler: worker processes of the local cluster (default: the CPUs).")] = None,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
 ) -> None:
     """Collect behaviour-policy trajectories and store them as Parquet datasets.
@@ -39,6 +43,7 @@ def collect(
     from gamps_cli.domains import domain_names, get_domain
 
     g = globals_of(ctx)
+    check_stage_executor("collect", executor, scheduler, workers)
     check_collect_options(n=n, seed=seed, seeds=seeds, validation=validation, policy_seed=policy_seed)
     exp = get_experiment(experiment, g.experiments) if experiment else None
     if env is None and exp is None:
@@ -57,7 +62,8 @@ def collect(
     store = g.store()
     with progress(f"collect {domain.name}", len(seed_list)) as bar:
         made = pipeline.collect(store, domain, n=n, seeds=seed_list, n_validation=validation, policy_seed=pseed,
-                                advance=lambda _: bar.advance(bar.task_ids[0]))
+                                advance=lambda _: bar.advance(bar.task_ids[0]),
+                                executor=executor, scheduler=scheduler, workers=workers)
     emit_rows([m.as_dict() for m in made], fmt, title="datasets")
 
 

@@ -9,6 +9,7 @@ import typer
 from gamps_cli import validate
 from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress, torch_threads
 from gamps_cli.cli.fit import experiment_datasets
+from gamps_cli.cli.train import check_stage_executor
 from gamps_cli.config import get_experiment
 
 
@@ -19,6 +20,9 @@ def evaluate_gradient(
     experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Every model fitted on this experiment's datasets.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Recompute evaluations that exist.")] = False,
     oracle_transitions: Annotated[Optional[int], typer.Option("--oracle-transitions", help="Swimmer: training transitions (a random subsample) on which the MVG with the model's Q is compared with the MVG with Q from real MuJoCo rollouts (default 200; the expensive part).")] = None,
+    executor: Annotated[str, typer.Option("--executor", help="local (here, one at a time) or dask (tasks on a Dask cluster: --scheduler, else a local one).")] = "local",
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="With --executor dask: the address of a running Dask scheduler, e.g. tcp://HOST:8786 (default: start a local cluster).")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", help="With --executor dask and no --scheduler: worker processes of the local cluster (default: the CPUs).")] = None,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
 ) -> None:
     """Evaluate fitted models at the behaviour policy (gridworld: exact DP).
@@ -41,6 +45,7 @@ def evaluate_gradient(
     from gamps_cli.domains import get_domain as get_domain_of
 
     g = globals_of(ctx)
+    check_stage_executor("evaluate-gradient", executor, scheduler, workers)
     model_ids = validate.ids("model id", model_ids)
     settings = {}
     if oracle_transitions is not None:
@@ -58,7 +63,8 @@ def evaluate_gradient(
         models = pipeline.select_models(store, model_ids)
     with progress("evaluate", len(models)) as bar:
         made = pipeline.evaluate_models(store, models, force=force, settings=settings,
-                                        advance=lambda _: bar.advance(bar.task_ids[0]))
+                                        advance=lambda _: bar.advance(bar.task_ids[0]),
+                                        executor=executor, scheduler=scheduler, workers=workers)
     emit_rows([m.as_dict() for m in made], fmt, title="evaluations")
     if any(not get_domain_of(m.env_id).discrete for m in models):
         from gamps_cli.cli.common import err

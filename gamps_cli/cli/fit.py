@@ -8,6 +8,7 @@ import typer
 
 from gamps_cli import validate
 from gamps_cli.cli.common import Format, emit_rows, globals_of, handle_errors, progress, torch_threads
+from gamps_cli.cli.train import check_stage_executor
 from gamps_cli.config import get_experiment
 from gamps_cli.names import WEIGHTINGS
 
@@ -22,6 +23,9 @@ def fit_model(
     experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Fit every dataset of this experiment (its env, n, policy seed, runs and model-fit settings).")] = None,
     model_fit: Annotated[Optional[str], typer.Option("--model-fit", help="Gridworld: adam (the paper's: Adam, lr 0.01, --model-steps steps from W = 0) or exact (the argmax) (default: the experiment's, else adam on v1, exact on v0).")] = None,
     model_steps: Annotated[Optional[int], typer.Option("--model-steps", help="Adam steps of --model-fit adam (default 500).")] = None,
+    executor: Annotated[str, typer.Option("--executor", help="local (here, one at a time) or dask (tasks on a Dask cluster: --scheduler, else a local one).")] = "local",
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="With --executor dask: the address of a running Dask scheduler, e.g. tcp://HOST:8786 (default: start a local cluster).")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", help="With --executor dask and no --scheduler: worker processes of the local cluster (default: the CPUs).")] = None,
     fmt: Annotated[Format, typer.Option("--format", help="Output: text table, json or csv.")] = Format.text,
 ) -> None:
     """Fit a transition model per dataset at the behaviour policy, by weighted likelihood.
@@ -35,9 +39,11 @@ def fit_model(
     """
     torch_threads()
     from gamps_cli import pipeline
+    from gamps_cli.cluster import local_cluster
     from gamps_cli.domains import get_domain
 
     g = globals_of(ctx)
+    check_stage_executor("fit-model", executor, scheduler, workers)
     dataset_ids = validate.ids("dataset id", dataset_ids)
     if weighting is not None:
         validate.weighting("--weighting", weighting)
@@ -59,10 +65,12 @@ def fit_model(
     store = g.store()
     rows = experiment_datasets(store, exp) if exp else pipeline.select_datasets(store, dataset_ids, env)
     made = []
-    for w in weightings:
-        with progress(f"fit {w}", len(rows)) as bar:
-            made += pipeline.fit_models(store, rows, weighting=w, q=qv, settings=settings,
-                                        advance=lambda _: bar.advance(bar.task_ids[0]))
+    with local_cluster(executor, scheduler, workers if len(weightings) > 1 else 0) as scheduler:  # one for all weightings
+        for w in weightings:
+            with progress(f"fit {w}", len(rows)) as bar:
+                made += pipeline.fit_models(store, rows, weighting=w, q=qv, settings=settings,
+                                            advance=lambda _: bar.advance(bar.task_ids[0]),
+                                            executor=executor, scheduler=scheduler, workers=workers)
     emit_rows([m.as_dict() for m in made], fmt, title="models")
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Annotated, Optional
 
 import typer
@@ -105,7 +106,9 @@ def train(
     iterations: Annotated[Optional[int], typer.Option("--iterations", "-k", help="Policy updates K (default: the experiment's).")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="One run with this seed.")] = None,
     seeds: Annotated[Optional[int], typer.Option("--seeds", help="Runs with seeds 0..K-1 (default: the experiment's runs).")] = None,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Parallel worker processes (results are identical for any number).")] = 1,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", help="Parallel worker processes (default 1; with --executor dask, the local cluster's, default: the CPUs). Results are identical for any number.")] = None,
+    executor: Annotated[str, typer.Option("--executor", help="local (processes of this machine) or dask (tasks on a Dask cluster: --scheduler, else a local one).")] = "local",
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="With --executor dask: the address of a running Dask scheduler, e.g. tcp://HOST:8786 (default: start a local cluster).")] = None,
     experiment: Annotated[Optional[str], typer.Option("--experiment", "-e", help="Take every setting from this experiments.toml entry (default: the file's default).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue interrupted runs from their last completed iteration.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Redo runs that exist (deletes them first).")] = False,
@@ -126,6 +129,10 @@ def train(
     interrupted one needs --resume. Prints: one row per run with its status and final
     return.
 
+    With --executor dask each run is a chain of tasks on a Dask cluster (workers read
+    the datasets from the shared --home; this process writes the database); the results
+    are bit-identical to the local executor's.
+
     Example: gamps train --algo gamps --seeds 20
     """
     torch_threads()
@@ -134,6 +141,7 @@ def train(
     g = globals_of(ctx)
     check_train_options(algo=algo, env=env, n_trajectories=n_trajectories, iterations=iterations, seed=seed, seeds=seeds,
                         workers=workers, min_ess_ratio=min_ess_ratio, baseline=baseline, policy_lr=policy_lr)
+    check_executor_options(executor, scheduler, workers)
     q = validate.q_norm("--q", q) if q is not None else None
     exp = get_experiment(experiment, g.experiments)
     if env is not None:
@@ -149,8 +157,14 @@ def train(
             exp = replace(exp, env=env_id, extra=keep, sizes=(), n_trajectories=get_domain(env).default_n)
         else:
             exp = replace(exp, env=env_id)
-    specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seed=seed, seeds=seeds, workers=workers,
+    here = 1 if scheduler is not None else (workers or ((os.cpu_count() or 1) if executor == "dask" else 1))
+    specs = experiment_specs(exp, algo=algo, n=n_trajectories, iterations=iterations, seed=seed, seeds=seeds, workers=here,
                              overrides={"min_ess_ratio": min_ess_ratio, "baseline": baseline, "policy_lr": policy_lr, "q": q})
+    if scheduler is not None:  # unreachable: said before any run is leased
+        from gamps_cli.cluster import dask_client
+
+        with dask_client(scheduler):
+            pass
     store = g.store()
     jobs, done = plan(store, specs, resume=resume, force=force)
     held = [o for o in done if o.status == "running"]  # leased by another live process
@@ -160,7 +174,8 @@ def train(
         err.print(f"{len(held)} run(s) being run by another process, left alone: {held[0].reason}", highlight=False)
     total = sum(j.spec.cfg.iterations + 1 - j.start_k for j in jobs)
     with train_progress(exp.name, jobs, total) as show:
-        outcomes = execute(store, jobs, workers=workers, on_iteration=show.iteration, on_done=show.done)
+        outcomes = execute(store, jobs, workers=workers, on_iteration=show.iteration, on_done=show.done,
+                           executor=executor, scheduler=scheduler)
     rows = [o.as_dict() for o in sorted(done + outcomes, key=lambda o: o.run_id)]
     emit_rows(rows, fmt, title="runs")
 
@@ -178,3 +193,25 @@ def check_train_options(*, algo, env, n_trajectories, iterations, seed, seeds, w
                    (validate.count, "--seeds", seeds), (validate.count, "--workers", workers),
                    (validate.fraction, "--min-ess-ratio", min_ess_ratio), (validate.baseline, "--baseline", baseline),
                    (validate.learning_rate, "--policy-lr", policy_lr))
+
+
+def check_executor_options(executor: str, scheduler: str | None, workers: int | None) -> None:
+    """--executor, --scheduler and --workers together (before anything runs)."""
+    from gamps_cli.cluster import check_executor
+    from gamps_cli.errors import InvalidValueError
+
+    check_executor(executor, scheduler, workers)
+    if scheduler is not None and workers is not None:
+        raise InvalidValueError(f"--workers {workers} sizes a local cluster: drop it with --scheduler (the workers of "
+                                f"the cluster at {scheduler} run the tasks)")
+
+
+def check_stage_executor(command: str, executor: str, scheduler: str | None, workers: int | None) -> None:
+    """The executor options of a stage that loops over datasets or models (collect,
+    fit-model, evaluate-gradient): --workers only sizes the local Dask cluster."""
+    from gamps_cli.errors import InvalidValueError
+
+    check_executor_options(executor, scheduler, workers)
+    if executor == "local" and workers is not None:
+        raise InvalidValueError(f"--workers {workers} sizes the local Dask cluster: add --executor dask (the local "
+                                f"executor of {command} runs one task at a time in this process)")
