@@ -153,27 +153,25 @@ class GridworldEffectModel(TransitionModel):
     costs O(#groups) whatever the dataset size:
 
     - ``fit="exact"``: the argmax. The objective is concave in the effect probabilities and
-      separates over actions, so per action a concave programme on the 5-simplex: a few
-      expectation-maximisation steps from the uniform table, then SLSQP (scipy) to the
-      optimum (EM's multiplicative updates cannot revive an effect a previous fit drove to
-      zero, so every fit starts from the uniform table; the optimum does not depend on it).
+      separates over actions, so per action a concave programme on the 5-simplex, solved
+      by a primal-dual interior-point Newton method (:func:`simplex_argmax`: the optimum
+      may lie on the simplex's boundary, or put probabilities of 1e-10 on effects only
+      transitions of tiny weight need), to a duality gap below 1e-15; no scipy.
     - ``fit="adam"``: the paper's protocol (App. B.1, SPEC §2 v1): ``steps`` full-batch Adam
       steps (lr ``lr``, betas (0.9, 0.999), eps 1e-8) on ``-sum w log p_hat`` from ``W = 0``,
-      every fit. It stops short of the argmax where the weights are spread thin -- which
-      is what the paper's Table 1 reflects.
+      every fit (:func:`adam_effect_fit`). It stops short of the argmax where the weights
+      are spread thin -- which is what the paper's Table 1 reflects.
     """
 
     kind = "gridworld-effects"
     FITS = ("exact", "adam")
 
     def __init__(self, W: torch.Tensor | None = None, *, layout: gw.Layout = gw.V0, fit: str = "exact",
-                 steps: int = 500, lr: float = 0.01, em_steps: int = 50, tol: float = 1e-13) -> None:
+                 steps: int = 500, lr: float = 0.01) -> None:
         if fit not in self.FITS:
             raise ValueError(f"unknown model fit {fit!r}: use one of {', '.join(self.FITS)}")
         self.W = torch.zeros(gw.N_ACTIONS, gw.N_EFFECTS, dtype=DTYPE) if W is None else torch.as_tensor(W, dtype=DTYPE)
         self.layout, self.fit_method, self.steps, self.lr = layout, fit, int(steps), float(lr)
-        self.em_steps = em_steps
-        self.tol = tol
 
     def effect_probs(self) -> torch.Tensor:
         """``p_hat(m | a)``, ``[A, M]``."""
@@ -221,28 +219,16 @@ class GridworldEffectModel(TransitionModel):
             W, grad_max = adam_effect_fit(gw_.numpy(), ga.numpy(), gc.numpy().astype(float), steps=self.steps, lr=self.lr)
             self.W = torch.from_numpy(W)
             return FitResult(loss=nll(self.effect_probs()), iterations=self.steps, converged=grad_max < 1e-6)
-        p = torch.full((gw.N_ACTIONS, gw.N_EFFECTS), 1.0 / gw.N_EFFECTS, dtype=DTYPE)
-        # A few EM steps from the uniform table bring p near the optimum ...
-        for _ in range(self.em_steps):
-            resp = p[ga] * gc
-            resp = resp / resp.sum(-1, keepdim=True)
-            counts = torch.zeros_like(p).index_add_(0, ga, resp * gw_[:, None])
-            tot = counts.sum(-1, keepdim=True)
-            p = torch.where(tot > 0, counts / tot.clamp_min(1e-300), p)
-        # ... and a sequential quadratic programme per action finishes the job: EM alone
-        # can take 1e5+ steps where effects share ambiguous transitions.
-        converged, iters = True, self.em_steps
-        for a in range(gw.N_ACTIONS):
-            sel = ga == a
-            if not bool(sel.any()):
-                continue
-            if _stationarity(gw_[sel].numpy(), gc[sel].numpy().astype(float), p[a].numpy()) < 1e-12:
-                continue  # EM already reached the optimum of this action
-            row, stat, nit = _solve_simplex_row(gw_[sel].numpy(), gc[sel].numpy().astype(float), p[a].numpy(), self.tol)
-            p[a] = torch.from_numpy(row)
-            converged &= stat < 1e-8
-            iters += nit
-        self.W = torch.log(p.clamp_min(1e-300))
+        p = np.full((gw.N_ACTIONS, gw.N_EFFECTS), 1.0 / gw.N_EFFECTS)  # actions without data keep the uniform table
+        w_np, a_np, c_np = gw_.numpy(), ga.numpy(), gc.numpy()
+        converged, iters = True, 0
+        for a in range(gw.N_ACTIONS):  # 4 independent 5-simplex programmes
+            sel = a_np == a
+            if sel.any():
+                p[a], nit, kkt = simplex_argmax(w_np[sel], c_np[sel])
+                converged &= kkt < 1e-8
+                iters += nit
+        self.W = torch.log(torch.from_numpy(p).clamp_min(1e-300))
         return FitResult(loss=nll(self.effect_probs()), iterations=iters, converged=bool(converged))
 
     def state_dict(self) -> dict[str, Any]:
@@ -265,46 +251,167 @@ def effect_nll_grad(W: np.ndarray, w: np.ndarray, onehot_GA: np.ndarray, C: np.n
     return p * ((onehot_GA.T @ w)[:, None] - acc)
 
 
+def adam_logit_bound(steps: int, lr: float, betas: tuple[float, float]) -> float:
+    """An upper bound on ``max |W|`` after ``steps`` Adam steps from ``W = 0``, whatever the
+    gradients: with ``m_t = (1 - b1) sum_k b1^(t-k) g_k`` and
+    ``v_t = (1 - b2) sum_k b2^(t-k) g_k^2``, Cauchy-Schwarz gives
+    ``|m_t| / sqrt(v_t) <= (1 - b1) / sqrt((1 - b2) (1 - b1^2 / b2))``, and a step moves each
+    entry by at most ``lr sqrt(1 - b2^t) / (1 - b1^t)`` times that (``inf`` if ``b1^2 >= b2``).
+    500 steps at lr 0.01, betas (0.9, 0.999): 16.1."""
+    b1, b2 = betas
+    r = b1 * b1 / b2
+    if not (0.0 <= b1 < 1.0 and 0.0 < b2 < 1.0 and r < 1.0):
+        return math.inf
+    ratio = (1.0 - b1) / math.sqrt((1.0 - b2) * (1.0 - r))
+    return sum(lr * math.sqrt(1.0 - b2**t) / (1.0 - b1**t) * ratio for t in range(1, steps + 1))
+
+
 def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, lr: float,
                     betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> tuple[np.ndarray, float]:
     """``steps`` Adam steps (torch.optim.Adam's update, step for step) from ``W = 0`` on the
-    pooled weighted NLL; returns ``(W, max |gradient| at the end)``."""
+    pooled weighted NLL; returns ``(W [A, M], max |gradient| at the end)``.
+
+    The 500 sequential steps are the cost of the paper's fit, so each is a dozen numpy
+    calls on preallocated 20-vectors (``W`` flattened, action-major), no allocation:
+
+    - gradient: with ``e = exp(W)`` and ``s_a = sum_m e_am``,
+      ``d/dW_am = e_am (wsum_a / s_a - sum_{g: a_g = a} w_g C_gm / (C_g . e_a))`` (the
+      softmax's normaliser cancels inside the ratio), i.e. one product ``K e`` with
+      ``K = [C_big; S]`` (``C_big[g, (a_g, m)] = C_gm``, ``S`` the block of ones summing each
+      action's entries), one division ``[w; wsum] / (K e)``, and one product with
+      ``[-C_big; I]^T``;
+    - no max-subtraction in the softmax: :func:`adam_logit_bound` bounds ``|W|`` (16.1 for
+      the paper's 500 steps at lr 0.01), far from ``exp``'s range; above 300 the
+      max-subtracted gradient (:func:`effect_nll_grad`) is used instead;
+    - both moments in one ``[2, 20]`` array, scaled by ``1 / (1 - beta)`` (so they update by
+      one product and one sum), the bias corrections, learning rate and eps folded into two
+      precomputed rows per step.
+    Equal to ``torch.optim.Adam`` on the unpooled autograd NLL to rounding (the tests: 1e-13
+    after 500 steps)."""
     b1, b2 = betas
-    onehot = np.eye(gw.N_ACTIONS)[a]
-    W = np.zeros((gw.N_ACTIONS, gw.N_EFFECTS))
-    m = np.zeros_like(W)
-    v = np.zeros_like(W)
-    for t in range(1, steps + 1):
-        g = effect_nll_grad(W, w, onehot, C)
-        m = b1 * m + (1 - b1) * g
-        v = b2 * v + (1 - b2) * g * g
-        W = W - (lr / (1 - b1**t)) * m / (np.sqrt(v) / math.sqrt(1 - b2**t) + eps)
+    A, M = gw.N_ACTIONS, gw.N_EFFECTS
+    AM, G = A * M, len(w)
+    a = np.asarray(a, dtype=np.int64)
+    C = np.asarray(C, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    onehot = np.eye(A)[a]
+    if adam_logit_bound(steps, lr, betas) > 300.0:
+        return _adam_effect_fit_stable(w, onehot, C, steps=steps, lr=lr, betas=betas, eps=eps)
+    C_big = np.zeros((G, AM))
+    C_big[np.arange(G)[:, None], a[:, None] * M + np.arange(M)] = C
+    wsum = onehot.T @ w
+    K = np.vstack([C_big, np.kron(np.eye(A), np.ones((1, M))).repeat(M, axis=0)])  # [G + AM, AM]
+    w_ext = np.concatenate([w, np.repeat(wsum, M)])
+    D_T = np.ascontiguousarray(np.vstack([-C_big, np.eye(AM)]).T)  # [AM, G + AM]
+    W, e, h = np.zeros(AM), np.empty(AM), np.empty(AM)
+    ratio = np.empty(G + AM)
+    # The moments scaled by 1 / (1 - b): m' = m / (1 - b1), v' = v / (1 - b2), so that
+    # m' = b1 m' + g and v' = b2 v' + g^2; Adam's step
+    # lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps) is then m' / (k1_t sqrt(v') + k2_t).
+    mv, gg = np.zeros((2, AM)), np.empty((2, AM))  # (m', v'); (g, g^2)
+    m_, v_, g, g2 = mv[0], mv[1], gg[0], gg[1]
+    decay = np.repeat([[b1], [b2]], AM, axis=1)
+    t = np.arange(1, steps + 1, dtype=np.float64)
+    step_t = lr / (1.0 - b1**t) * (1.0 - b1)
+    k1 = list(np.repeat((math.sqrt(1.0 - b2) / (np.sqrt(1.0 - b2**t) * step_t))[:, None], AM, axis=1))
+    k2 = list(np.repeat((eps / step_t)[:, None], AM, axis=1))
+    u = np.empty(AM)
+    for k in range(steps):
+        np.exp(W, out=e)
+        K.dot(e, out=ratio)
+        np.divide(w_ext, ratio, out=ratio)
+        D_T.dot(ratio, out=h)
+        np.multiply(e, h, out=g)  # the gradient
+        np.multiply(g, g, out=g2)
+        np.multiply(mv, decay, out=mv)
+        np.add(mv, gg, out=mv)
+        np.sqrt(v_, out=u)
+        np.multiply(u, k1[k], out=u)
+        np.add(u, k2[k], out=u)
+        np.divide(m_, u, out=u)
+        np.subtract(W, u, out=W)
+    W = W.reshape(A, M)
     return W, float(np.abs(effect_nll_grad(W, w, onehot, C)).max())
 
 
-def _solve_simplex_row(w: np.ndarray, C: np.ndarray, p0: np.ndarray, tol: float):
-    """``max_p sum_g w_g log(C_g . p)`` over the simplex (weights rescaled to sum to one)."""
-    from scipy.optimize import minimize
+def _adam_effect_fit_stable(w, onehot, C, *, steps, lr, betas, eps) -> tuple[np.ndarray, float]:
+    """:func:`adam_effect_fit` with the max-subtracted softmax (the gradient of
+    :func:`effect_nll_grad`), for settings whose logits could leave ``exp``'s range."""
+    b1, b2 = betas
+    W = np.zeros((gw.N_ACTIONS, gw.N_EFFECTS))
+    m, v = np.zeros_like(W), np.zeros_like(W)
+    for t in range(1, steps + 1):
+        g = effect_nll_grad(W, w, onehot, C)
+        m = b1 * m + (1 - b1) * g
+        v = b2 * v + (1 - b2) * (g * g)
+        W = W - (lr / (1 - b1**t)) * (m / (np.sqrt(v) / math.sqrt(1 - b2**t) + eps))
+    return W, float(np.abs(effect_nll_grad(W, w, onehot, C)).max())
 
+
+def simplex_argmax(w: np.ndarray, C: np.ndarray, *, max_iter: int = 100) -> tuple[np.ndarray, int, float]:
+    """``argmax_p sum_g w_g log(C_g . p)`` over the simplex of ``C.shape[1]`` effects
+    (weights rescaled to sum to one): ``(p, Newton iterations, KKT residual)``.
+
+    A concave programme whose optimum may be on the boundary: a primal-dual interior-point
+    Newton method on its KKT conditions ``grad_m - nu + s_m = 0``, ``sum p = 1``,
+    ``p_m s_m = tau`` (``p, s >= 0``, ``grad = C^T (w / C p)``, ``nu = 1`` at the optimum),
+    ``tau = mu / 10`` with ``mu = p . s / k`` the duality measure, steps to 99 % of the
+    boundary, until ``mu < 1e-16`` (then the objective is within ``k mu`` of the optimum)
+    and the residuals are below 1e-13. Each Newton system is ``(k + 1) x (k + 1)``:
+    ``[[A + S/P, 1], [1^T, 0]]`` with ``A = C^T diag(w / lik^2) C``. Effects that no group
+    is consistent with get 0 at once; at the end, probabilities below 1e-12 of clearly
+    inactive effects (``grad_m < 1 - 1e-6``) are set to exactly 0 when that keeps the
+    objective finite and within 1e-15. The KKT residual returned is
+    ``max(max_m |p_m (grad_m - 1)|, max_m (grad_m - 1)^+)`` (0 at the optimum)."""
+    w = np.asarray(w, dtype=np.float64)
     w = w / w.sum()
-
-    def f(p):
-        z = np.maximum(C @ p, 1e-300)
-        return -float(w @ np.log(z)), -(C.T @ (w / z))
-
-    res = minimize(f, np.clip(p0, 1e-12, 1.0), jac=True, method="SLSQP", bounds=[(0.0, 1.0)] * C.shape[1],
-                   constraints=[{"type": "eq", "fun": lambda p: p.sum() - 1.0, "jac": lambda p: np.ones_like(p)}],
-                   options={"ftol": tol, "maxiter": 500})
-    p = np.clip(res.x, 0.0, None)
+    C = np.asarray(C, dtype=np.float64)
+    M = C.shape[1]
+    used = C.any(0)
+    Cu = C[:, used]
+    k = Cu.shape[1]
+    out = np.zeros(M)
+    if k == 1:
+        out[used] = 1.0
+        return out, 0, 0.0
+    p = np.full(k, 1.0 / k)
+    grad = Cu.T @ (w / (Cu @ p))
+    nu = 1.0
+    s = np.maximum(nu - grad, 0.0) + 1e-2
+    K = np.zeros((k + 1, k + 1))
+    K[:k, k] = K[k, :k] = 1.0
+    it = 0
+    for it in range(1, max_iter + 1):
+        lik = Cu @ p
+        grad = Cu.T @ (w / lik)
+        mu = float(p @ s) / k
+        r_d = grad - nu + s
+        r_p = 1.0 - p.sum()
+        if mu < 1e-16 and np.abs(r_d).max() < 1e-13 and abs(r_p) < 1e-13:
+            it -= 1
+            break
+        A = (Cu * (w / lik**2)[:, None]).T @ Cu
+        r_c = (0.1 * mu if it > 1 else mu) - p * s
+        K[:k, :k] = A + np.diag(s / p)
+        sol = np.linalg.solve(K, np.concatenate([r_d + r_c / p, [r_p]]))
+        dp, dnu = sol[:k], sol[k]
+        ds = (r_c - s * dp) / p
+        alpha = 1.0
+        for x, dx in ((p, dp), (s, ds)):
+            neg = dx < 0
+            if neg.any():
+                alpha = min(alpha, 0.99 * float((-x[neg] / dx[neg]).min()))
+        if alpha < 1e-14:
+            break  # stalled (rounding): the current point is the answer
+        p, s, nu = p + alpha * dp, s + alpha * ds, nu + alpha * dnu
     p = p / p.sum()
-    return p, _stationarity(w, C, p), int(res.nit)
-
-
-def _stationarity(w: np.ndarray, C: np.ndarray, p: np.ndarray) -> float:
-    """Largest gradient of the weight-normalised objective in the softmax logits:
-    ``d f / d W_m = p_m (grad_m - 1)`` (``grad . p = 1``); 0 at the optimum."""
-    w = w / w.sum()
-    grad = C.T @ (w / np.maximum(C @ p, 1e-300))
-    return float(np.abs(p * (grad - 1.0)).max())
-
-
+    grad = Cu.T @ (w / (Cu @ p))
+    snap = (p < 1e-12) & (grad < 1.0 - 1e-6)
+    if snap.any():
+        q = np.where(snap, 0.0, p)
+        q /= q.sum()
+        lik_q = Cu @ q
+        if (lik_q > 0).all() and float(w @ np.log(lik_q)) >= float(w @ np.log(Cu @ p)) - 1e-15:
+            p, grad = q, Cu.T @ (w / lik_q)
+    out[used] = p
+    return out, it, max(float(np.abs(p * (grad - 1.0)).max()), float(np.maximum(grad - 1.0, 0.0).max()))

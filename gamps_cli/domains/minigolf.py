@@ -138,20 +138,28 @@ class RectifiedLinearGaussianModel(TransitionModel):
     """Minigolf's model class (SPEC §3): ``x' = x - max(0, eps)``,
     ``eps ~ N(mu(x, a), sigma(x, a))`` with ``mu`` and ``log sigma`` affine in ``(x, a)``.
 
-    Fitted by the weighted Gaussian log-likelihood of the travelled distance ``x - x'``,
-    full batch, warm-started from the previous fit (the first fit starts from weighted
-    least squares): Adam with the SPEC's learning rate 0.02 until ``patience`` steps bring
-    no improvement above ``tol`` (at most ``max_steps``), then L-BFGS to the argmax.
+    Fitted by the weighted Gaussian log-likelihood of the travelled distance ``x - x'``
+    (Eq. 2), full batch, warm-started from the previous fit (the first fit starts from
+    weighted least squares and a constant ``sigma``): a damped Newton solve with the
+    analytic gradient and Hessian (:func:`newton_fit`), to the argmax in a few steps.
+    ``lr`` is kept for the configs that record ``model_lr`` (SPEC §3's Adam rate, the
+    fit's optimiser before issue 11); the Newton solve has no learning rate.
+
+    Where the weighted likelihood is unbounded (all the mass on at most three transitions,
+    or on transitions an affine mean fits exactly: ``sigma -> 0`` there sends it to
+    infinity), the fit stops where ``log sigma`` reaches ``LOG_SIGMA_MIN`` (-100) at a
+    weighted transition -- ``log sigma`` is kept in ``[LOG_SIGMA_MIN, LOG_SIGMA_MAX]`` at
+    every transition of positive weight -- and reports ``converged = False``: finite
+    parameters and loss, never NaN.
     """
 
     kind = "rectified-linear-gaussian"
 
-    def __init__(self, *, lr: float = 0.02, max_steps: int = 25, patience: int = 10, tol: float = 1e-10) -> None:
+    def __init__(self, *, lr: float = 0.02, max_iter: int = 100) -> None:
         self.V_mu = torch.zeros(3, dtype=DTYPE)
         self.V_logsig = torch.zeros(3, dtype=DTYPE)
-        self.lr, self.max_steps, self.patience, self.tol = lr, max_steps, patience, tol
+        self.lr, self.max_iter = lr, int(max_iter)
         self.fitted = False
-        self._adam: dict[str, Any] | None = None
 
     @staticmethod
     def inputs(obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -193,63 +201,23 @@ class RectifiedLinearGaussianModel(TransitionModel):
         obs, act = batch.obs_NT[m], batch.act_NT[m]
         d = (obs - batch.next_obs_NT[m]).to(DTYPE)[..., 0]
         w = weights_NT[m].to(DTYPE)
+        z = self.inputs(obs, act)
         if not self.fitted:
-            z = self.inputs(obs, act)
             sw = w.sqrt()[:, None]
             sol = torch.linalg.lstsq(z * sw, (d * sw[:, 0])[:, None]).solution[:, 0]
             resid = d - z @ sol
             var = float((w * resid**2).sum() / w.sum().clamp_min(1e-300))
             self.V_mu = sol
             self.V_logsig = torch.tensor([0.0, 0.0, 0.5 * math.log(max(var, 1e-8))], dtype=DTYPE)
-        V_mu = self.V_mu.clone().requires_grad_(True)
-        V_ls = self.V_logsig.clone().requires_grad_(True)
-
-        def loss_fn():
-            mu, ls = self.params(obs, act, V_mu, V_ls)
-            return -(w * self._log_density(d, mu, ls)).sum()
-
-        # Phase 1: Adam with the SPEC's learning rate, until `patience` steps bring no gain.
-        opt = torch.optim.Adam([V_mu, V_ls], lr=self.lr)
-        best, best_params, since, steps = math.inf, (V_mu.detach().clone(), V_ls.detach().clone()), 0, 0
-        for steps in range(1, self.max_steps + 1):
-            opt.zero_grad()
-            loss = loss_fn()
-            lv = float(loss.detach())
-            if lv < best - self.tol:
-                best, best_params, since = lv, (V_mu.detach().clone(), V_ls.detach().clone()), 0
-            else:
-                since += 1
-                if since >= self.patience:
-                    break
-            loss.backward()
-            opt.step()
-        # Phase 2: L-BFGS from Adam's best point to the argmax of Eq. 2 (6 parameters: a
-        # few ms, where Adam alone oscillates around the optimum for thousands of steps).
-        with torch.no_grad():
-            V_mu.copy_(best_params[0])
-            V_ls.copy_(best_params[1])
-        lbfgs = torch.optim.LBFGS([V_mu, V_ls], lr=1.0, max_iter=200, tolerance_grad=1e-10,
-                                  tolerance_change=1e-14, history_size=20, line_search_fn="strong_wolfe")
-
-        def closure():
-            lbfgs.zero_grad()
-            loss = loss_fn()
-            loss.backward()
-            return loss
-
-        lbfgs.step(closure)
-        with torch.no_grad():
-            final = float(loss_fn())
-        if math.isfinite(final) and final <= best:
-            best, best_params = final, (V_mu.detach().clone(), V_ls.detach().clone())
-        self.V_mu, self.V_logsig = best_params
+        nll = _WeightedGaussianNLL(z.numpy(), d.numpy(), w.numpy())
+        V0 = np.concatenate([self.V_mu.numpy(), self.V_logsig.numpy()])
+        if not (np.isfinite(V0).all() and nll.in_box(V0)):  # a start outside the box: the constant model of the weighted data
+            V0 = np.zeros(6)
+            V0[2] = float(nll.wp @ nll.dp) / max(nll.wsum_p, 1e-300) if nll.wsum_p > 0 else 0.0
+        V, f, iters, grad_max = newton_fit(nll, V0, max_iter=self.max_iter)
+        self.V_mu, self.V_logsig = torch.from_numpy(V[:3].copy()), torch.from_numpy(V[3:].copy())
         self.fitted = True
-        grad_ok = True
-        Vm, Vl = best_params[0].clone().requires_grad_(True), best_params[1].clone().requires_grad_(True)
-        mu, ls = self.params(obs, act, Vm, Vl)
-        gm, gl = torch.autograd.grad(-(w * self._log_density(d, mu, ls)).sum(), (Vm, Vl))
-        grad_ok = float(torch.cat([gm, gl]).abs().max()) < 1e-6
-        return FitResult(loss=best, iterations=steps, converged=grad_ok)
+        return FitResult(loss=f, iterations=iters, converged=grad_max < 1e-6)
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "V_mu": self.V_mu.tolist(), "V_logsig": self.V_logsig.tolist(), "fitted": self.fitted}
@@ -258,6 +226,132 @@ class RectifiedLinearGaussianModel(TransitionModel):
         self.V_mu = torch.tensor(state["V_mu"], dtype=DTYPE)
         self.V_logsig = torch.tensor(state["V_logsig"], dtype=DTYPE)
         self.fitted = bool(state.get("fitted", True))
+
+
+LOG_2PI = math.log(2 * math.pi)
+LOG_SIGMA_MIN, LOG_SIGMA_MAX = -100.0, 20.0
+
+
+class _WeightedGaussianNLL:
+    """``f(V) = -sum_i w_i log p(d_i | z_i; V)`` of the rectified linear-Gaussian model,
+    ``V = [V_mu (3), V_logsig (3)]``, with its analytic gradient and Hessian, batched
+    (numpy) over the transitions. Transitions of weight 0 are dropped (they add nothing,
+    and ``0 * inf`` would be NaN).
+
+    Per transition, with ``mu = z . V_mu``, ``s = z . V_logsig``, ``q = exp(-2 s)``:
+    a travel ``d > 0`` costs ``r^2 q / 2 + s + log(2 pi) / 2`` (``r = d - mu``), gradient
+    ``(-r q, 1 - r^2 q)`` and Hessian ``[[q, 2 r q], [2 r q, 2 r^2 q]]`` in ``(mu, s)``; an
+    exact zero travel costs ``-log Phi(t)``, ``t = -mu e^{-s}``, gradient ``lam (e^{-s}, t)``
+    and Hessian ``lam (t + lam) grad_t grad_t^T - lam hess_t`` (``lam = phi(t) / Phi(t)``,
+    ``grad_t = (-e^{-s}, -t)``, ``hess_t = [[0, e^{-s}], [e^{-s}, t]]``). The chain rule
+    through the affine maps gives the 6 x 6 Hessian as three weighted Gram matrices."""
+
+    def __init__(self, z: np.ndarray, d: np.ndarray, w: np.ndarray) -> None:
+        keep = w > 0
+        z, d, w = z[keep], d[keep], w[keep]
+        pos = d > 0
+        self.zp, self.dp, self.wp = z[pos], d[pos], w[pos]
+        self.z0, self.w0 = z[~pos], w[~pos]
+        self.z = z
+        self.wsum_p = float(self.wp.sum())
+
+    def _mass(self, mu0, s0):
+        """``-log Phi(t)`` and ``lam(t)`` of the zero-travel transitions (torch's log_ndtr: numpy has none)."""
+        t = -mu0 * np.exp(-s0)
+        log_cdf = torch.special.log_ndtr(torch.from_numpy(t)).numpy()
+        lam = np.exp(-0.5 * t * t - 0.5 * LOG_2PI - log_cdf)
+        return t, log_cdf, lam
+
+    def in_box(self, V: np.ndarray) -> bool:
+        """``log sigma`` within ``[LOG_SIGMA_MIN, LOG_SIGMA_MAX]`` at every weighted transition."""
+        s = self.z @ V[3:]
+        return bool(s.size == 0 or (s.min() >= LOG_SIGMA_MIN and s.max() <= LOG_SIGMA_MAX))
+
+    def value(self, V: np.ndarray) -> float:
+        s = self.zp @ V[3:]
+        r = self.dp - self.zp @ V[:3]
+        f = float(self.wp @ (0.5 * r * r * np.exp(-2.0 * s) + s)) + 0.5 * LOG_2PI * self.wsum_p
+        if self.w0.size:
+            _, log_cdf, _ = self._mass(self.z0 @ V[:3], self.z0 @ V[3:])
+            f -= float(self.w0 @ log_cdf)
+        return f
+
+    def derivatives(self, V: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(f, gradient [6], Hessian [6, 6])``."""
+        zp, wp = self.zp, self.wp
+        s = zp @ V[3:]
+        r = self.dp - zp @ V[:3]
+        q = np.exp(-2.0 * s)
+        rq = r * q
+        r2q = r * rq
+        f = float(wp @ (0.5 * r2q + s)) + 0.5 * LOG_2PI * self.wsum_p
+        g = np.concatenate([zp.T @ (wp * -rq), zp.T @ (wp * (1.0 - r2q))])
+        H = np.empty((6, 6))
+        zw = zp * wp[:, None]
+        H[:3, :3] = (zw * q[:, None]).T @ zp
+        H[:3, 3:] = (zw * (2.0 * rq)[:, None]).T @ zp
+        H[3:, 3:] = (zw * (2.0 * r2q)[:, None]).T @ zp
+        if self.w0.size:
+            z0, w0 = self.z0, self.w0
+            s0 = z0 @ V[3:]
+            t, log_cdf, lam = self._mass(z0 @ V[:3], s0)
+            e = np.exp(-s0)
+            f -= float(w0 @ log_cdf)
+            g += np.concatenate([z0.T @ (w0 * lam * e), z0.T @ (w0 * lam * t)])
+            c = lam * (t + lam)
+            zw0 = z0 * w0[:, None]
+            H[:3, :3] += (zw0 * (c * e * e)[:, None]).T @ z0
+            H[:3, 3:] += (zw0 * (c * e * t - lam * e)[:, None]).T @ z0
+            H[3:, 3:] += (zw0 * (c * t * t - lam * t)[:, None]).T @ z0
+        H[3:, :3] = H[:3, 3:].T
+        return f, g, H
+
+
+def newton_fit(nll: _WeightedGaussianNLL, V0: np.ndarray, *, max_iter: int = 100, gtol: float = 1e-12):
+    """Levenberg-damped Newton descent of ``nll`` from ``V0``: ``(V, f, iterations, max |gradient|)``.
+
+    Each iteration solves ``(H + lam diag(|H|)) delta = -g`` (``lam = 0``: the plain Newton
+    step, while H is positive definite and the step lowers f) and accepts the step only
+    if f stays finite and does not increase, and ``log sigma`` stays in its box at every
+    weighted transition; otherwise ``lam`` grows tenfold (a shorter step, turning toward
+    the gradient). So f decreases monotonically whatever the start and the curvature (the
+    Gaussian likelihood is not convex in ``(mu, log sigma)``), and the rectification's
+    kink (``d > 0`` vs ``d = 0``) is no kink in the parameters: each transition's branch is
+    fixed by its data. Stops at a gradient below ``gtol``, or when an accepted step lowers
+    f by less than 1e-15 relative while undamped (machine precision: the optimum) or at
+    the largest damping (against the box, when the likelihood is unbounded), or when no
+    step lowers f, or after ``max_iter`` iterations."""
+    V = np.array(V0, dtype=np.float64)
+    f, g, H = nll.derivatives(V)
+    lam, it = 0.0, 0
+    for it in range(1, max_iter + 1):
+        if not np.abs(g).max() > gtol:
+            it -= 1
+            break
+        diag = np.abs(np.diag(H))
+        scale = np.maximum(diag, 1e-12 * max(1.0, float(diag.max())))
+        accepted = False
+        while lam <= 1e30:
+            try:
+                L = np.linalg.cholesky(H + lam * np.diag(scale))
+            except np.linalg.LinAlgError:
+                lam = max(1e-8, 10.0 * lam)
+                continue
+            step = -np.linalg.solve(L.T, np.linalg.solve(L, g))
+            V_new = V + step
+            f_new = nll.value(V_new) if nll.in_box(V_new) else math.inf
+            if f_new <= f:
+                accepted = True
+                break
+            lam = max(1e-8, 10.0 * lam)
+        if not accepted:
+            break
+        V, f_old = V_new, f
+        f, g, H = nll.derivatives(V)
+        if f_old - f <= 1e-15 * max(1.0, abs(f)) and (lam <= 1e-6 or lam >= 1e16):
+            break  # a (near-)Newton step, or the most damped one, gains nothing: done
+        lam = 0.0 if lam <= 1e-6 else lam / 100.0
+    return V, f, it, float(np.abs(g).max())
 
 
 class MinigolfTrueDynamics:
