@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 GAMPS  := $(BIN)/gamps
 
-.PHONY: install browser test test-slow table1 figure2 figure1 figure3-minigolf figure3-swimmer bench bench-quick regression reproduce clean
+.PHONY: install browser postgres test test-slow table1 figure2 figure1 figure3-minigolf figure3-swimmer bench bench-quick regression reproduce clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,7 +17,10 @@ install: $(STAMP)  ## create .venv and install gamps with its pinned dependencie
 browser:  ## Debian's chromium + chromium-driver for the HTML report test (needs root or sudo; required under CI=true)
 	bash scripts/install-browser.sh || [ "$${CI:-}" != "true" ]
 
-test: $(STAMP) browser  ## the default test suite (what CI runs)
+postgres:  ## Debian's postgresql server binaries for the PostgreSQL store tests (needs root or sudo; required under CI=true)
+	bash scripts/install-postgres.sh || [ "$${CI:-}" != "true" ]
+
+test: $(STAMP) browser postgres  ## the default test suite (what CI runs; the tests start their own PostgreSQL server)
 	$(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)  ## the tests marked slow
