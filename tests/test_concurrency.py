@@ -1,55 +1,80 @@
-"""Many processes writing one store at once (gamps_cli.store, pipeline, runner).
+"""Many processes writing one store at once (gamps_cli.store, pipeline, runner), on SQLite
+and on a real PostgreSQL server (tests/postgres.py).
 
 Real processes (forked from the test, so that each starts in milliseconds; each opens
 its own Store) are released at one instant by a barrier: collects, fits, evaluations and
-trains of the same and of different configs. Every expected row must be there exactly
-once, and the reports equal those of the same stages run one after the other. The
-database's lock is also held by hand to check the retries with backoff."""
+trains of the same and of different configs, and bare insert-or-gets of one identity.
+Every expected row must be there exactly once, and the reports equal those of the same
+stages run one after the other. The database's lock (SQLite's write lock, a PostgreSQL
+table lock) is also held by hand to check the retries with backoff."""
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import pandas as pd
+import psycopg
 import pytest
+import sqlalchemy as sa
 
 import gamps_cli.store as store_mod
 from gamps_cli import pipeline
-from gamps_cli.domains import get_domain
+from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.report import sources, summary, tables
 from gamps_cli.runner import RunSpec, execute, plan
 from gamps_cli.store import Store, StoreBusyError
 from gamps_cli.train import make_config
+from postgres import BACKENDS
 from processes import gamps, run_at_once, one_torch_thread  # noqa: F401 (an autouse fixture)
 
 GRID = get_domain("gridworld")
 SEEDS = [0, 1, 2]
 
 
-def open_store(home: Path, **kw) -> Store:
-    return Store(f"sqlite:///{home / 'gamps.db'}", home, **kw)
+class Where(NamedTuple):
+    """A store: its artifact directory and database URL."""
+
+    home: Path
+    url: str
+
+
+def sqlite_store(home: Path) -> Where:
+    return Where(home, f"sqlite:///{home / 'gamps.db'}")
+
+
+def where(backend: str, home: Path, request) -> Where:
+    """A new store of this backend with its files in ``home``."""
+    if backend == "sqlite":
+        return sqlite_store(home)
+    return Where(home, request.getfixturevalue("pg_database")(home.name))
+
+
+def open_store(at: Where, **kw) -> Store:
+    return Store(at.url, at.home, **kw)
 
 
 # The stages, as `gamps collect / fit-model / evaluate-gradient / train` call them.
-def collect(home: Path, n: int, seeds: list[int]) -> None:
-    pipeline.collect(open_store(home), GRID, n=n, seeds=seeds, n_validation=n)
+def collect(at: Where, n: int, seeds: list[int]) -> None:
+    pipeline.collect(open_store(at), GRID, n=n, seeds=seeds, n_validation=n)
 
 
-def fit(home: Path, weighting: str) -> None:
-    store = open_store(home)
+def fit(at: Where, weighting: str) -> None:
+    store = open_store(at)
     pipeline.fit_models(store, store.datasets(env_id=GRID.env_id), weighting=weighting, q=2.0)
 
 
-def evaluate(home: Path) -> None:
-    store = open_store(home)
+def evaluate(at: Where) -> None:
+    store = open_store(at)
     pipeline.evaluate_models(store, store.models())
 
 
-def train(home: Path, algo: str, n: int = 20, seeds: list[int] = SEEDS) -> None:
-    store = open_store(home)
+def train(at: Where, algo: str, n: int = 20, seeds: list[int] = SEEDS) -> None:
+    store = open_store(at)
     jobs, _ = plan(store, [RunSpec(make_config(algo, "gridworld", n, 2), s) for s in seeds])
     execute(store, jobs)
 
@@ -88,22 +113,28 @@ def identities(store: Store) -> dict[str, list[tuple]]:
     }
 
 
-def duplicate_groups(home: Path) -> list[tuple]:
-    """Identity groups with more than one row, straight from the database."""
-    con = sqlite3.connect(home / "gamps.db")
+def duplicate_groups(at: Where) -> list[tuple]:
+    """Identity groups with more than one row, straight from the database (SQL written
+    here, not the library's indexes)."""
+    engine = sa.create_engine(at.url)
+    if engine.dialect.name == "postgresql":  # JSON is text there (gamps_cli.store.schema.JSONText)
+        fit = "(config::json ->> 'model_fit'), (config::json ->> 'model_steps')"
+    else:
+        fit = "json_extract(config, '$.model_fit'), json_extract(config, '$.model_steps')"
     queries = [
         "SELECT 'dataset', count(*) FROM datasets GROUP BY env_id, n_trajectories, seed, role, policy_seed, "
         "coalesce(train_id, 0) HAVING count(*) > 1",
         "SELECT 'model', count(*) FROM models GROUP BY dataset_id, weighting, CASE weighting WHEN 'ml' THEN NULL ELSE q END, "
-        "json_extract(config, '$.model_fit'), json_extract(config, '$.model_steps') HAVING count(*) > 1",
+        f"{fit} HAVING count(*) > 1",
         "SELECT 'evaluation', count(*) FROM evaluations GROUP BY model_id HAVING count(*) > 1",
         "SELECT 'run', count(*) FROM runs GROUP BY config_hash, seed HAVING count(*) > 1",
         "SELECT 'iteration', count(*) FROM iterations GROUP BY run_id, k HAVING count(*) > 1",
     ]
     try:
-        return [row for q in queries for row in con.execute(q).fetchall()]
+        with engine.connect() as con:
+            return [tuple(row) for q in queries for row in con.exec_driver_sql(q).fetchall()]
     finally:
-        con.close()
+        engine.dispose()
 
 
 def reports(store: Store) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -115,12 +146,12 @@ def reports(store: Store) -> tuple[pd.DataFrame, pd.DataFrame]:
     return t1, s
 
 
-@pytest.fixture(scope="module")
-def concurrent_and_sequential(tmp_path_factory):
-    together = tmp_path_factory.mktemp("together")
+@pytest.fixture(scope="module", params=BACKENDS)
+def concurrent_and_sequential(tmp_path_factory, request):
+    together = where(request.param, tmp_path_factory.mktemp("together"), request)
     for phase in PHASES:
         run_at_once([lambda f=f, a=a: f(together, *a) for f, a in phase])
-    one_by_one = tmp_path_factory.mktemp("one_by_one")
+    one_by_one = where(request.param, tmp_path_factory.mktemp("one_by_one"), request)
     for phase in PHASES:
         for f, a in phase:
             f(one_by_one, *a)
@@ -158,17 +189,55 @@ def test_reports_are_unchanged_by_concurrency(concurrent_and_sequential):
     assert set(t1a.loc[t1a["n_trajectories"] == 20, "runs"]) == {3}  # 3 seeds: 3 runs (not 6)
 
 
+# =========================================================================== one identity, many processes
+def _race(at: Where, out: Path, what: str, i: int) -> None:
+    store = open_store(at)
+    if what == "run":
+        row, created = store.get_or_add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=7, config={"i": i},
+                                            config_hash="same", experiment=None)
+    else:
+        batch = GRID.collect(GRID.behaviour_policy(0), 5, data_rng(0, "train"))
+        row, created = store.get_or_add_dataset(batch, env_id=GRID.env_id, seed=0, role="train", policy_seed=0)
+    (out / f"{what}-{i}.json").write_text(json.dumps({"id": row.id, "created": created}))
+
+
+@pytest.mark.parametrize("what", ["run", "dataset"])
+def test_insert_or_get_of_one_identity_at_once_makes_one_row(tmp_path, db_url, what):
+    """Six processes insert the same run (or dataset with its file) at one instant:
+    exactly one inserts it, the five others get that row back (the unique index decides,
+    not a read before the insert), and one row (and one file) is there."""
+    at = Where(tmp_path / "home", db_url)
+    open_store(at).engine.dispose()
+    run_at_once([lambda i=i: _race(at, tmp_path, what, i) for i in range(6)])
+    got = [json.loads((tmp_path / f"{what}-{i}.json").read_text()) for i in range(6)]
+    assert sum(g["created"] for g in got) == 1, got
+    assert len({g["id"] for g in got}) == 1, got
+    store = open_store(at)
+    if what == "run":
+        assert [r.id for r in store.runs()] == [got[0]["id"]]
+    else:
+        (row,) = store.datasets()
+        assert row.id == got[0]["id"] and store.artifact_ok(row)
+        assert [p.name for p in (at.home / "datasets").iterdir()] == [Path(row.path).name]  # no stray or temporary file
+
+
 # =========================================================================== locked database
-def hold_write_lock(db: Path, seconds: float) -> threading.Thread:
-    """Another connection holding the write lock for ``seconds`` (in a thread)."""
+def hold_write_lock(url: str, seconds: float) -> threading.Thread:
+    """Another connection holding the write lock for ``seconds`` (in a thread): SQLite's
+    one write lock, or on PostgreSQL an exclusive lock of the runs table."""
     ready = threading.Event()
+    engine = sa.engine.make_url(url)
 
     def hold():
-        con = sqlite3.connect(db, isolation_level=None)
-        con.execute("BEGIN IMMEDIATE")
+        if engine.get_backend_name() == "sqlite":
+            con = sqlite3.connect(engine.database, isolation_level=None)
+            con.execute("BEGIN IMMEDIATE")
+        else:
+            con = psycopg.connect(host=engine.host, port=engine.port, user=engine.username, dbname=engine.database)
+            con.execute("LOCK TABLE runs IN EXCLUSIVE MODE")  # psycopg began the transaction
         ready.set()
         time.sleep(seconds)
-        con.execute("ROLLBACK")
+        con.rollback() if isinstance(con, psycopg.Connection) else con.execute("ROLLBACK")
         con.close()
 
     t = threading.Thread(target=hold)
@@ -177,9 +246,9 @@ def hold_write_lock(db: Path, seconds: float) -> threading.Thread:
     return t
 
 
-def test_a_locked_database_is_retried_with_backoff(tmp_path):
-    store = open_store(tmp_path, busy_timeout=0.02)
-    holder = hold_write_lock(tmp_path / "gamps.db", 0.6)
+def test_a_locked_database_is_retried_with_backoff(tmp_path, db_url):
+    store = open_store(Where(tmp_path, db_url), busy_timeout=0.02)
+    holder = hold_write_lock(db_url, 0.6)
     t0 = time.monotonic()
     run, created = store.get_or_add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={},
                                         config_hash="h", experiment=None)
@@ -189,10 +258,10 @@ def test_a_locked_database_is_retried_with_backoff(tmp_path):
     assert store.lock_retries >= 2 and waited >= 0.5
 
 
-def test_a_database_locked_through_every_retry_is_a_clean_error(tmp_path, monkeypatch):
+def test_a_database_locked_through_every_retry_is_a_clean_error(tmp_path, db_url, monkeypatch):
     monkeypatch.setattr(store_mod.core, "LOCK_RETRIES", 2)
-    store = open_store(tmp_path, busy_timeout=0.02)
-    holder = hold_write_lock(tmp_path / "gamps.db", 1.5)
+    store = open_store(Where(tmp_path, db_url), busy_timeout=0.02)
+    holder = hold_write_lock(db_url, 1.5)
     try:
         with pytest.raises(StoreBusyError) as ei:
             store.get_or_add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={},
@@ -210,14 +279,15 @@ def test_identical_commands_at_once_leave_one_row_each(tmp_path):
     """Two `gamps collect` and two `gamps train` of one config, four real `gamps`
     processes at once: 3 training + 3 validation datasets and 3 runs (schema 3: 12
     datasets, and then duplicate runs)."""
-    open_store(tmp_path).engine.dispose()
+    at = sqlite_store(tmp_path)
+    open_store(at).engine.dispose()
     procs = [gamps(tmp_path, "collect", "gridworld", "--n", 20, "--seeds", 3) for _ in range(2)]
     procs += [gamps(tmp_path, "train", "-a", "gamps", "--env", "gridworld", "-n", 20, "-k", 2, "--seeds", 3)
               for _ in range(2)]
     for p in procs:
         out, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
-    store = open_store(tmp_path)
+    store = open_store(at)
     assert len(store.datasets()) == 3 and len(store.datasets(role="validation")) == 3
     assert sorted((r.seed, r.status) for r in store.runs()) == [(0, "finished"), (1, "finished"), (2, "finished")]
-    assert duplicate_groups(tmp_path) == []
+    assert duplicate_groups(at) == []
