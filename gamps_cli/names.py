@@ -1,6 +1,8 @@
-"""Names the command line shows in its help, as plain strings, so that `gamps --help`
-needs neither the domain registry nor torch (tests/test_imports.py checks them equal to
-`gamps_cli.domains.domain_names()` and `gamps_cli.weighting.WEIGHTINGS`)."""
+"""Names the command line and the config checks use, as plain strings, so that `gamps
+--help`, `gamps ls` and the experiments.toml checks need neither the domain registry's
+modules nor torch (tests/test_imports.py checks them equal to
+`gamps_cli.domains.domain_names()`, `gamps_cli.weighting.WEIGHTINGS` and
+`gamps_cli.gradients.BASELINES`)."""
 
 from __future__ import annotations
 
@@ -9,3 +11,9 @@ DOMAIN_NAMES = ("gridworld", "gridworld-v0", "minigolf", "swimmer")
 
 WEIGHTINGS = ("ml", "gamps")
 """The model weightings, as `gamps_cli.weighting.WEIGHTINGS`."""
+
+ALGOS = ("gamps", "ml", "reinforce", "gpomdp")
+"""The training algorithms (`gamps_cli.train.ALGOS` is this tuple)."""
+
+BASELINES = ("optimal", "none")
+"""The baseline protocols, as `gamps_cli.gradients.BASELINES`."""

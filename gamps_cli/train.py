@@ -16,17 +16,17 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
-import torch
-
-from gamps_cli.data import TrajectoryBatch
-from gamps_cli.domains import Domain, get_domain
+from gamps_cli.domains import domain_info, get_domain
 from gamps_cli.errors import InvalidValueError
-from gamps_cli.gradients import BASELINES, gpomdp, mvg_coefficients, per_decision_weights, reinforce, trajectory_weights
-from gamps_cli.weighting import ess, log_ratios, parse_q, transition_weights
+from gamps_cli.names import ALGOS, BASELINES
 
-ALGOS = ("gamps", "ml", "reinforce", "gpomdp")
+if TYPE_CHECKING:  # torch and the estimators are imported where the loop runs: configs need none of them
+    import torch
+
+    from gamps_cli.data import TrajectoryBatch
+    from gamps_cli.domains import Domain
 
 
 def check_algo(algo: str) -> str:
@@ -88,8 +88,11 @@ class TrainConfig:
 
 
 def make_config(algo: str, env: str, n_trajectories: int, iterations: int, **overrides: Any) -> TrainConfig:
-    """A config with the domain's SPEC defaults (learning rates, betas) unless overridden."""
-    domain = get_domain(env)
+    """A config with the domain's SPEC defaults (learning rates, betas) unless overridden
+    (the domain's static facts: no torch)."""
+    from gamps_cli.validate import q_norm
+
+    domain = domain_info(env)
     base: dict[str, Any] = {"policy_lr": domain.policy_lr, "policy_betas": tuple(domain.policy_betas)}
     extra = dict(domain.train_defaults())
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -101,7 +104,7 @@ def make_config(algo: str, env: str, n_trajectories: int, iterations: int, **ove
     base.update({k: v for k, v in overrides.items() if v is not None})
     base["extra"] = {**extra, **base.get("extra", {})}
     if "q" in base:
-        base["q"] = parse_q(base["q"])
+        base["q"] = q_norm("q", base["q"])
     return TrainConfig(algo=check_algo(algo), env=domain.env_id, n_trajectories=n_trajectories,
                        iterations=iterations, **base)
 
@@ -139,6 +142,8 @@ class Diverged(Exception):
 
 def iteration_generator(seed: int, k: int, stream: int) -> torch.Generator:
     """The generator of (run seed, iteration, stream): independent of how the run was split."""
+    import torch
+
     return torch.Generator().manual_seed(int.from_bytes(hashlib.sha256(f"{seed}/{k}/{stream}".encode()).digest()[:8], "little"))
 
 
@@ -146,11 +151,14 @@ class Loop:
     """One run's iterations over a fixed batch."""
 
     def __init__(self, cfg: TrainConfig, batch: TrajectoryBatch, seed: int, state: dict[str, Any] | None = None) -> None:
+        from gamps_cli.optim import Adam
+
         self.cfg, self.batch, self.seed = cfg, batch, seed
         self.domain: Domain = get_domain(cfg.env)
         self.policy0 = self.domain.behaviour_policy(cfg.policy_seed)
-        self.theta = self.policy0.theta.clone().requires_grad_(True)
-        self.opt = torch.optim.Adam([self.theta], lr=cfg.policy_lr, betas=tuple(cfg.policy_betas))
+        self.theta = self.policy0.theta.clone()
+        # torch.optim.Adam's update and state format, without the torch._dynamo import of torch.optim
+        self.opt = Adam(self.theta, lr=cfg.policy_lr, betas=tuple(cfg.policy_betas))
         self.settings = {**self.domain.train_defaults(), **cfg.extra}
         self.model = self.domain.make_model(self.settings) if cfg.algo in ("gamps", "ml") else None
         self.k = 0
@@ -165,9 +173,8 @@ class Loop:
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.k = int(state["k"])
-        with torch.no_grad():
-            self.theta.copy_(state["theta"])
-        self.opt.load_state_dict(state["adam"])
+        self.theta.copy_(state["theta"])
+        self.opt.load_state_dict(state["adam"])  # a torch.optim.Adam state of earlier checkpoints too
         if self.model is not None and state.get("model") is not None:
             self.model.load_state_dict(state["model"])
 
@@ -181,6 +188,11 @@ class Loop:
 
     def gradient(self) -> tuple[torch.Tensor, float, float | None, dict[str, float]]:
         """(gradient, ESS, fit loss, phase times) at the current theta."""
+        import torch
+
+        from gamps_cli.gradients import gpomdp, mvg_coefficients, per_decision_weights, reinforce, trajectory_weights
+        from gamps_cli.weighting import ess, log_ratios, transition_weights
+
         cfg, batch, policy, times = self.cfg, self.batch, self.policy, {}
         self.metrics = {}
         t = time.perf_counter()
@@ -227,6 +239,8 @@ class Loop:
 
     def step(self) -> tuple[IterationRecord, bool]:
         """Iteration ``k``: the record of theta_k and whether the ESS condition stopped the run."""
+        import torch
+
         k = self.k
         t0 = time.perf_counter()
         ret = self.evaluate(k)
@@ -239,9 +253,7 @@ class Loop:
         stop = self.cfg.min_ess_ratio is not None and ess_val / self.batch.n_trajectories < self.cfg.min_ess_ratio
         if not stop:
             t = time.perf_counter()
-            self.opt.zero_grad()
-            self.theta.grad = -g.to(self.theta.dtype)  # ascent
-            self.opt.step()
+            self.opt.step(-g.to(self.theta.dtype))  # ascent
             times["step"] = _lap(t)
             if not bool(torch.isfinite(self.theta).all()):
                 raise Diverged(f"non-finite policy parameters after iteration {k}")
@@ -263,12 +275,16 @@ def _lap(t: float) -> float:
 
 
 def save_state(state: dict[str, Any]) -> bytes:
+    import torch
+
     buf = io.BytesIO()
     torch.save(state, buf)
     return buf.getvalue()
 
 
 def load_state(data: bytes) -> dict[str, Any]:
+    import torch
+
     return torch.load(io.BytesIO(data), weights_only=True)
 
 
@@ -281,6 +297,8 @@ def run_loop(cfg: TrainConfig, batch: TrajectoryBatch, seed: int, emit: Emit, st
     Returns the reason the run ended ('' when it did all K iterations). Raises
     :class:`Diverged` on NaN/inf.
     """
+    import torch
+
     with torch.random.fork_rng(devices=[]):
         loop = Loop(cfg, batch, seed, load_state(state) if state else None)
         while loop.k < cfg.iterations:

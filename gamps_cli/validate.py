@@ -244,33 +244,33 @@ class Setting:
 
 def algorithm(name: str, value: Any, *, error: Error = InvalidValueError) -> str:
     """A training algorithm (``gamps_cli.train.ALGOS``)."""
-    from gamps_cli.train import ALGOS
+    from gamps_cli.names import ALGOS
 
     return choice(name, value, ALGOS, what="algorithm", error=error)
 
 
 def weighting(name: str, value: Any, *, error: Error = InvalidValueError) -> str:
     """A model weighting (``gamps_cli.weighting.WEIGHTINGS``)."""
-    from gamps_cli.weighting import WEIGHTINGS
+    from gamps_cli.names import WEIGHTINGS
 
     return choice(name, value, WEIGHTINGS, what="weighting", error=error)
 
 
 def _weightings(name: str, value: Any, *, error: Error = InvalidValueError) -> tuple[str, ...]:
-    from gamps_cli.weighting import WEIGHTINGS
+    from gamps_cli.names import WEIGHTINGS
 
     return string_list(name, value, WEIGHTINGS, what="weighting", error=error)
 
 
 def _algos(name: str, value: Any, *, error: Error = InvalidValueError) -> tuple[str, ...]:
-    from gamps_cli.train import ALGOS
+    from gamps_cli.names import ALGOS
 
     return string_list(name, value, ALGOS, what="algorithm", error=error)
 
 
 def baseline(name: str, value: Any, *, error: Error = InvalidValueError) -> str:
     """A baseline protocol (``gamps_cli.gradients.BASELINES``)."""
-    from gamps_cli.gradients import BASELINES
+    from gamps_cli.names import BASELINES
 
     return choice(name, value, BASELINES, what="baseline", error=error)
 

@@ -1,16 +1,20 @@
-"""The contract every domain fulfils, and helpers shared by the stages."""
+"""The contract every domain fulfils, and helpers shared by the stages (light: the
+registry in gamps_cli.domains imports this module without torch or numpy)."""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING
 
-import numpy as np
-import torch
-
-from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import InvalidValueError
-from gamps_cli.models import TransitionModel
-from gamps_cli.policies import Policy
+
+if TYPE_CHECKING:
+    import numpy as np
+    import torch
+
+    from gamps_cli.data import TrajectoryBatch
+    from gamps_cli.models import TransitionModel
+    from gamps_cli.policies import Policy
 
 
 class Domain(ABC):
@@ -81,5 +85,7 @@ def check_positive(name: str, value: int) -> int:
 def data_rng(seed: int, role: str) -> np.random.Generator:
     """The generator of a dataset: training and validation sets of one seed use
     independent streams."""
+    import numpy as np
+
     stream = {"train": 0, "validation": 1}[role]
     return np.random.default_rng([seed, stream])
