@@ -13,6 +13,7 @@ import shutil
 import sqlite3
 from pathlib import Path
 
+import psycopg
 import pytest
 import sqlalchemy as sa
 
@@ -274,3 +275,174 @@ def test_identity_is_enforced_by_the_database_with_nulls(tmp_path):
         con.execute(run)
     con.execute(run.replace("0, 0, '{}'", "0, 1, '{}'"))  # another seed is another run
     con.close()
+
+
+# =========================================================================== PostgreSQL
+# The same schema, checks and migrations on a real PostgreSQL server (tests/postgres.py).
+def pg_sql(url: str, query: str, params=()) -> list[tuple]:
+    u = sa.engine.make_url(url)
+    with psycopg.connect(host=u.host, port=u.port, user=u.username, dbname=u.database, autocommit=True) as con:
+        cur = con.execute(query, params)
+        return [tuple(r) for r in cur.fetchall()] if cur.description else []
+
+
+def pg_tables(url: str) -> set[str]:
+    return {r[0] for r in pg_sql(url, "SELECT tablename FROM pg_tables WHERE schemaname = 'public'")}
+
+
+def pg_snapshot(url: str) -> list:
+    """Every table with its columns and rows (to check that nothing was written)."""
+    out = []
+    for t in sorted(pg_tables(url)):
+        cols = pg_sql(url, "SELECT column_name, data_type FROM information_schema.columns WHERE table_name = %s "
+                           "ORDER BY ordinal_position", (t,))
+        out.append((t, cols, sorted(map(repr, pg_sql(url, f'SELECT * FROM "{t}"')))))
+    return out
+
+
+def test_pg_new_store_has_the_current_schema_and_its_identity_indexes(tmp_path, pg_url):
+    store = Store(pg_url, tmp_path / "home")
+    assert dict(pg_sql(pg_url, "SELECT key, value FROM gamps_meta")) == \
+        {"schema_version": str(store_mod.SCHEMA_VERSION), "min_gamps_version": store_mod.SCHEMA_SINCE}
+    assert pg_tables(pg_url) == set(store_mod.Base.metadata.tables)
+    indexes = dict(pg_sql(pg_url, "SELECT indexname, indexdef FROM pg_indexes WHERE schemaname = 'public'"))
+    for ix in store_mod.IDENTITY_INDEXES:
+        assert ix.name in indexes and indexes[ix.name].startswith("CREATE UNIQUE INDEX"), ix.name
+    assert "COALESCE(seed," in indexes["uq_datasets_identity"] and "COALESCE(train_id," in indexes["uq_datasets_identity"]
+    # 64-bit integers (validate allows seeds up to 2^63 - 1) and JSON as text (NaN, inf)
+    types = dict(pg_sql(pg_url, "SELECT table_name || '.' || column_name, data_type FROM information_schema.columns "
+                                "WHERE table_schema = 'public'"))
+    assert types["runs.id"] == types["runs.seed"] == types["datasets.policy_seed"] == "bigint"
+    assert types["models.config"] == "text"
+    run = store.add_run(algo="gamps", env_id="e", dataset_id=None, seed=2**63 - 1, config={"q": float("inf"), "x": float("nan")},
+                        config_hash="h", experiment=None)
+    back = Store(pg_url, tmp_path / "home").get_run(run.id)
+    assert back.seed == 2**63 - 1 and back.config["q"] == float("inf") and back.config["x"] != back.config["x"]
+    store.engine.dispose()
+    Store(pg_url, tmp_path / "home").engine.dispose()  # reopening changes nothing
+    assert dict(pg_sql(pg_url, "SELECT key, value FROM gamps_meta"))["schema_version"] == "4"
+
+
+def test_pg_concurrent_openers_create_a_new_store_once(tmp_path, pg_url):
+    run_at_once([lambda: Store(pg_url, tmp_path / "home").datasets() for _ in range(5)])
+    assert sorted(pg_sql(pg_url, "SELECT key, value FROM gamps_meta")) == \
+        [("min_gamps_version", store_mod.SCHEMA_SINCE), ("schema_version", "4")]
+
+
+def test_pg_newer_schema_is_refused_unmodified(tmp_path, pg_url):
+    Store(pg_url, tmp_path / "home").engine.dispose()
+    pg_sql(pg_url, "UPDATE gamps_meta SET value = '5' WHERE key = 'schema_version'")
+    pg_sql(pg_url, "UPDATE gamps_meta SET value = '0.7.0' WHERE key = 'min_gamps_version'")
+    before = pg_snapshot(pg_url)
+    with pytest.raises(SchemaError) as ei:
+        Store(pg_url, tmp_path / "home")
+    msg = str(ei.value)
+    assert "schema version 5" in msg and "pip install 'gamps>=0.7.0'" in msg and "\n" not in msg
+    assert pg_snapshot(pg_url) == before
+    pg_sql(pg_url, "UPDATE gamps_meta SET value = 'abc' WHERE key = 'schema_version'")
+    with pytest.raises(SchemaError, match="abc"):
+        Store(pg_url, tmp_path / "home")
+
+
+def test_pg_another_programs_database_is_refused_unmodified(tmp_path, pg_url):
+    pg_sql(pg_url, "CREATE TABLE customers (id SERIAL PRIMARY KEY, name TEXT)")
+    pg_sql(pg_url, "INSERT INTO customers (name) VALUES ('Ada')")
+    before = pg_snapshot(pg_url)
+    with pytest.raises(SchemaError, match="not a gamps store") as ei:
+        Store(pg_url, tmp_path / "home")
+    assert "customers" in str(ei.value)
+    assert pg_snapshot(pg_url) == before
+
+
+def test_pg_missing_column_names_the_migration_and_its_fix_works(tmp_path, pg_url):
+    Store(pg_url, tmp_path / "home").engine.dispose()
+    pg_sql(pg_url, "ALTER TABLE runs DROP COLUMN lease_pid")
+    with pytest.raises(SchemaError, match=r"runs\.lease_pid.*migration 3 -> 4"):
+        Store(pg_url, tmp_path / "home")
+    pg_sql(pg_url, "UPDATE gamps_meta SET value = '3' WHERE key = 'schema_version'")
+    store = Store(pg_url, tmp_path / "home")
+    assert "lease_pid" in {c["name"] for c in sa.inspect(store.engine).get_columns("runs")}
+
+
+def test_pg_unreachable_server_is_a_one_line_schema_error(tmp_path, pg_server):
+    from gamps_cli.pgserver import free_port
+
+    url = f"postgresql+psycopg://gamps@127.0.0.1:{free_port()}/nothing"
+    with pytest.raises(SchemaError) as ei:
+        Store(url, tmp_path / "home")
+    msg = str(ei.value)
+    assert url in msg and "cannot be reached" in msg and "\n" not in msg
+
+
+def pg_schema3_from_fixture(url: str, home: Path) -> None:
+    """The schema-3 fixture's rows (duplicates included) in a PostgreSQL store of schema 3:
+    today's tables without what migration 3 -> 4 adds (models.fit_key, the run leases,
+    the identity indexes), then every row copied from the SQLite file, ids and all."""
+    Store(url, home).engine.dispose()
+    for ix in store_mod.IDENTITY_INDEXES:
+        pg_sql(url, f"DROP INDEX {ix.name}")
+    pg_sql(url, "ALTER TABLE models DROP COLUMN fit_key")
+    for column in ("lease_host", "lease_pid", "heartbeat_at"):
+        pg_sql(url, f"ALTER TABLE runs DROP COLUMN {column}")
+    pg_sql(url, "DELETE FROM gamps_meta")
+    src = sqlite3.connect(FIXTURE / "gamps.db")
+    for table in ("gamps_meta", "datasets", "models", "evaluations", "runs", "iterations"):
+        cur = src.execute(f"SELECT * FROM {table} ORDER BY 1")
+        cols = [d[0] for d in cur.description]
+        for row in cur.fetchall():
+            pg_sql(url, f"INSERT INTO {table} ({', '.join(map(repr, cols)).replace(chr(39), chr(34))}) "
+                        f"VALUES ({', '.join(['%s'] * len(cols))})", row)
+        if "id" in cols:
+            pg_sql(url, f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), (SELECT max(id) FROM {table}))")
+    src.close()
+    shutil.copytree(FIXTURE / "datasets", home / "datasets", dirs_exist_ok=True)
+
+
+def test_pg_schema_3_store_is_upgraded_and_its_duplicates_merged(tmp_path, pg_url):
+    """Migration 3 -> 4 on PostgreSQL: the fixture's duplicates merged as on SQLite, the
+    identity indexes made, and the interrupted run resumed to its end."""
+    home = tmp_path / "home"
+    pg_schema3_from_fixture(pg_url, home)
+    assert pg_sql(pg_url, "SELECT value FROM gamps_meta WHERE key = 'schema_version'") == [("3",)]
+    iterations_before = pg_sql(pg_url, "SELECT run_id, k, ret, grad_norm, ess, fit_loss FROM iterations "
+                                       "WHERE run_id IN (2, 3) ORDER BY run_id, k")
+    store = Store(pg_url, home)
+    meta = dict(pg_sql(pg_url, "SELECT key, value FROM gamps_meta"))
+    assert meta["schema_version"] == "4" and meta["min_gamps_version"] == store_mod.SCHEMA_SINCE
+    assert json.loads(meta["migration_4_merged"]) == {"datasets": 2, "models": 1, "evaluations": 1, "runs": 1}
+    assert [(d.id, d.role, d.train_id) for d in store.datasets(role=None)] == [(1, "train", None), (2, "validation", 1)]
+    assert [(m.id, m.dataset_id) for m in store.models()] == [(1, 1)]
+    assert [(r.id, r.status, r.dataset_id, r.lease_pid) for r in store.runs()] == \
+        [(2, "finished", 1, None), (3, "interrupted", 1, None)]
+    assert pg_sql(pg_url, "SELECT run_id, k, ret, grad_norm, ess, fit_loss FROM iterations ORDER BY run_id, k") == \
+        iterations_before
+    from gamps_cli.domains import get_domain
+
+    assert store.models()[0].fit_key == store_mod.fit_key("ml", 2.0, get_domain("gridworld").model_settings({}))
+    indexes = {r[0] for r in pg_sql(pg_url, "SELECT indexname FROM pg_indexes WHERE schemaname = 'public'")}
+    assert {ix.name for ix in store_mod.IDENTITY_INDEXES} <= indexes
+    jobs, done = plan(store, [GPOMDP_SPEC, GAMPS_SPEC], resume=True)
+    assert [(o.run_id, o.skipped) for o in done] == [(2, True)] and [(j.run_id, j.start_k) for j in jobs] == [(3, 2)]
+    (out,) = execute(store, jobs)
+    assert out.status == "finished" and store.iterations_frame([3])["k"].tolist() == [0, 1, 2, 3]
+
+
+def test_pg_identity_is_enforced_by_the_database_with_nulls(tmp_path, pg_url):
+    """Raw inserts bypassing the library: PostgreSQL itself refuses a second training
+    set (train_id NULL: the coalesce expression index), model, evaluation or run."""
+    Store(pg_url, tmp_path / "home").engine.dispose()
+    prov = "'{}', '0', '{}', '2026-01-01'"
+    ds = ("INSERT INTO datasets (env_id, role, n_trajectories, n_transitions, policy_seed, train_id, path, sha256, seed, "
+          f"config, code_version, package_versions, created_at) VALUES ('e', 'train', 5, 5, 0, NULL, '', '', 0, {prov})")
+    model = ("INSERT INTO models (dataset_id, env_id, kind, weighting, q, fit_loss, fit_iterations, path, sha256, fit_key, "
+             f"seed, config, code_version, package_versions, created_at) VALUES (1, 'e', 'k', 'ml', 2, 0, 1, '', '', 'abc', 0, {prov})")
+    ev = f"INSERT INTO evaluations (model_id, metrics, seed, config, code_version, package_versions, created_at) VALUES (1, '{{}}', 0, {prov})"
+    run = ("INSERT INTO runs (algo, env_id, config_hash, status, iterations_done, seed, config, code_version, "
+           f"package_versions, created_at) VALUES ('gamps', 'e', 'h', 'running', 0, NULL, {prov})")
+    for stmt in (ds, model, ev, run):
+        pg_sql(pg_url, stmt)
+        with pytest.raises(psycopg.errors.UniqueViolation):
+            pg_sql(pg_url, stmt)
+    pg_sql(pg_url, ds.replace("5, 5, 0", "6, 6, 0"))  # another N is another dataset
+    pg_sql(pg_url, run.replace("0, NULL, '{}'", "0, 1, '{}'"))  # another seed is another run
+    assert pg_sql(pg_url, "SELECT count(*) FROM datasets") == [(2,)] and pg_sql(pg_url, "SELECT count(*) FROM runs") == [(2,)]

@@ -49,6 +49,14 @@ class _NotHeld(Exception):
     """Inside a transaction: the run is not leased to this process (rolls it back)."""
 
 
+def _shown(url: str) -> str:
+    try:
+        parsed = sa.engine.make_url(url)
+    except sa.exc.ArgumentError:
+        return url
+    return parsed.render_as_string(hide_password=True) if parsed.password else url
+
+
 def _reason(reason: str | None) -> str | None:
     """A run's reason as its column holds it (PostgreSQL refuses a longer VARCHAR value)."""
     limit = RunRow.__table__.c.reason.type.length
@@ -127,6 +135,8 @@ class Store:
 
     def __init__(self, url: str, home: Path, *, busy_timeout: float = BUSY_TIMEOUT) -> None:
         self.url, self.home = url, Path(home)
+        self.shown = _shown(url)
+        """The URL as messages show it (a password hidden)."""
         self.lock_retries = 0
         """Transactions this Store retried because the database was locked."""
         try:
@@ -159,7 +169,7 @@ class Store:
             names = self._object_names()
         if "gamps_meta" not in names:
             raise SchemaError(
-                f"database {self.url!r} is not a gamps store (it has tables {sorted(names)[:5]}): use a new --db path"
+                f"database {self.shown!r} is not a gamps store (it has tables {sorted(names)[:5]}): use a new --db path"
             )
         meta = self._meta()
         raw = meta.get("schema_version")
@@ -168,12 +178,12 @@ class Store:
             need = meta.get("min_gamps_version")
             fix = (f"install gamps >= {need} (pip install 'gamps>={need}')" if need
                    else "install the newer gamps release that wrote it")
-            raise SchemaError(f"database {self.url!r} has schema version {version}, newer than this gamps "
+            raise SchemaError(f"database {self.shown!r} has schema version {version}, newer than this gamps "
                               f"{gamps_cli.__version__} reads (schema {SCHEMA_VERSION}): {fix}, or use another --db path")
         ours = set(Base.metadata.tables)
         if not ours <= names:
             raise SchemaError(
-                f"database {self.url!r} lacks the tables {', '.join(sorted(ours - names))}: it is damaged; "
+                f"database {self.shown!r} lacks the tables {', '.join(sorted(ours - names))}: it is damaged; "
                 "restore it from a copy or start a new store (a new --db path)"
             )
         if isinstance(version, int) and version < SCHEMA_VERSION and all(v in MIGRATIONS for v in range(version, SCHEMA_VERSION)):
@@ -181,7 +191,7 @@ class Store:
             version = SCHEMA_VERSION
         if version != SCHEMA_VERSION:
             raise SchemaError(
-                f"database {self.url!r} has schema version {version!r}, this gamps expects {SCHEMA_VERSION}: "
+                f"database {self.shown!r} has schema version {version!r}, this gamps expects {SCHEMA_VERSION}: "
                 "use a store made by this version (a new --db path) or the matching gamps release"
             )
         self._check_columns(version)
@@ -194,8 +204,11 @@ class Store:
                 insp = sa.inspect(conn)
                 return set(insp.get_table_names()) | set(insp.get_view_names())
         except (DatabaseError, OperationalError) as e:
-            msg = str(getattr(e, "orig", e)).splitlines()[0]
-            raise SchemaError(f"database {self.url!r} cannot be read ({msg}): point --db/GAMPS_DB at a gamps store or a new file") from None
+            msg = (str(getattr(e, "orig", e)).strip().splitlines() or [type(e).__name__])[0]
+            if self.engine.dialect.name == "sqlite":
+                raise SchemaError(f"database {self.shown!r} cannot be read ({msg}): point --db/GAMPS_DB at a gamps store or a new file") from None
+            raise SchemaError(f"database {self.shown!r} cannot be reached or read ({msg}): check that its server runs and the "
+                              "URL's host, port, user and database name, or point --db/GAMPS_DB at another store") from None
 
     def _meta(self) -> dict[str, str]:
         with self.reading() as s:
@@ -249,13 +262,13 @@ class Store:
                 name = f"{table.name}.{column.name}"
                 since = COLUMNS_SINCE.get((table.name, column.name))
                 if since is None:
-                    raise SchemaError(f"database {self.url!r} lacks column {name} (there since schema 1): it is damaged; "
+                    raise SchemaError(f"database {self.shown!r} lacks column {name} (there since schema 1): it is damaged; "
                                       "restore it from a copy or start a new store (a new --db path)")
                 fix = (f"set its schema_version to {since - 1} (UPDATE gamps_meta SET value = '{since - 1}' WHERE key = "
                        f"'schema_version') so that gamps reruns that migration, or restore it from a copy"
                        if since - 1 in REPEATABLE_MIGRATIONS else
                        "restore it from a copy, or add the column as that migration does (gamps_cli.store.MIGRATIONS)")
-                raise SchemaError(f"database {self.url!r} lacks column {name}, which migration {since - 1} -> {since} "
+                raise SchemaError(f"database {self.shown!r} lacks column {name}, which migration {since - 1} -> {since} "
                                   f"({MIGRATIONS[since - 1].__name__}) adds, though it says schema {version}: {fix}")
 
     def _use_wal(self) -> None:
@@ -303,7 +316,7 @@ class Store:
                     raise
                 if attempt == LOCK_RETRIES:
                     msg = str(getattr(e, "orig", e)).splitlines()[0]
-                    raise StoreBusyError(f"database {self.url!r} stayed locked through {LOCK_RETRIES} retries ({msg}): "
+                    raise StoreBusyError(f"database {self.shown!r} stayed locked through {LOCK_RETRIES} retries ({msg}): "
                                          "another process holds a long write transaction; retry when it ends") from None
                 self.lock_retries += 1
                 time.sleep(delay * (0.5 + _jitter.random()))
