@@ -607,9 +607,14 @@ def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
             r = ref_ms.get(env)
             add(key, label, "s", gr["wall_s"], TARGETS[target], 1e3 * gr["wall_s"]["median"] / r if r else None,
                 f"ref. iterations ({env})")
+    for name, d in results.get("other_benches", {}).items():
+        for path, st in _stats_in(d):
+            unit = next((u for suffix, u in (("_per_s", "/s"), ("_ms", "ms"), ("_s", "s"), ("_ratio", "x")) if
+                         path.endswith(suffix)), "")
+            add(f"{name}:{path}", f"{name}: {path}", unit, st, None, None, "")
     sw = results.get("swimmer")
     if sw:
-        add("swimmer_iteration", "one GAMPS iteration, swimmer, N = 100 (slowest of the run's first ones)", "s",
+        add("swimmer_iteration", "one GAMPS iteration, swimmer, N = 100 (a run's first 3; the target is on the slowest)", "s",
             stats([it["phases_s"]["total"] for it in sw["iterations"]]), None, None, "",
             max(it["phases_s"]["total"] for it in sw["iterations"]) < TARGETS["swimmer_iteration_s"])
         rows[-1]["target"] = TARGETS["swimmer_iteration_s"]
@@ -620,6 +625,15 @@ def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
         add("swimmer_peak_memory", "swimmer iteration, peak memory", "GiB", stats([sw["peak_memory_gib"]]),
             TARGETS["swimmer_peak_memory_gib"])
     return rows
+
+
+def _stats_in(d: Any, prefix: str = "") -> list[tuple[str, dict[str, Any]]]:
+    """The statistics (dicts with a median and a count) inside another module's results."""
+    if not isinstance(d, dict):
+        return []
+    if "median" in d and "n" in d:
+        return [(prefix, {k: d.get(k, math.nan) for k in ("median", "q1", "q3", "min", "max", "n")})]
+    return [x for k, v in d.items() for x in _stats_in(v, f"{prefix}.{k}" if prefix else str(k))]
 
 
 def _fmt(x: float | None, unit: str) -> str:
@@ -679,6 +693,10 @@ def print_details(results: dict[str, Any]) -> None:
     if "table1_cli" in results:
         c = results["table1_cli"]["commands_s"]
         print("make table1, per command line (median s): " + ", ".join(f"{k} {v['median']:.2f}" for k, v in c.items()))
+        if "startup" in results:
+            floor = results["startup"]["seconds"]["gamps collect gridworld --n 10"]["median"]
+            print(f"  of which process start-up about {len(c)} x {floor:.2f} s (a computing command with almost "
+                  f"nothing to compute: `gamps collect gridworld --n 10`) = {len(c) * floor:.1f} s")
     for key in ("iteration_gridworld", "iteration_minigolf"):
         if key in results:
             it = results[key]
@@ -697,7 +715,8 @@ def print_details(results: dict[str, Any]) -> None:
                   f"+ planning {m['planning']:.2f} (collect + store {m['datasets']:.0f} datasets, {m['runs']:.0f} runs) "
                   f"+ worker start-up {m['worker_startup_max']:.2f} (median of the workers {m['worker_startup_median']:.2f}) "
                   f"+ compute {m['compute_per_worker']:.1f} + evaluation {m['evaluation_per_worker']:.1f} "
-                  f"(per worker: {m['compute']:.1f} + {m['evaluation']:.1f} CPU-s in all) + teardown {m['teardown']:.2f} "
+                  f"(the sums over all runs, {m['compute']:.1f} + {m['evaluation']:.1f} s, over the "
+                  f"{results[key]['workers']} workers) + teardown {m['teardown']:.2f} "
                   f"+ other {m['other']:.1f}; the parent's store writes {m['store_writes']:.1f} s "
                   f"({m['iteration_rows']:.0f} rows x {m['store_write_ms']:.2f} ms, checkpoints of "
                   f"{m['checkpoint_bytes']:.0f} B), concurrent with the workers (medians of {b['wall']['n']} runs)")
