@@ -9,6 +9,7 @@ import time
 import pytest
 
 from gamps_cli import bench
+from processes import one_torch_thread  # noqa: F401  (autouse: one torch thread, as the runner uses)
 
 
 def test_stats_against_hand_values():
@@ -54,13 +55,10 @@ def test_figures_targets_and_relative_figures():
 def test_grid_breakdown_on_a_real_store(tmp_path):
     """A tiny grid run in process: the breakdown's compute and evaluation are the sums of
     the stored phase times, and its parts add up to the wall time."""
-    import torch
-
     from gamps_cli.runner import RunSpec, execute, plan
     from gamps_cli.store import Store
     from gamps_cli.train import make_config
 
-    torch.set_num_threads(1)
     store = Store.open(f"sqlite:///{tmp_path}/gamps.db", tmp_path)
     specs = [RunSpec(make_config(a, "gridworld", 10, 3), s, "bench-test") for a in ("gamps", "reinforce") for s in (0, 1)]
     t_launch = time.time()

@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 import torch
 
 from envs import minigolf as mg
@@ -27,12 +26,7 @@ from gamps_cli.train import Loop, iteration_generator, make_config
 from gamps_cli.weighting import transition_weights
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from processes import one_torch_thread  # noqa: E402,F401  (autouse: one torch thread, as the runner uses)
 
 
 def _loop(env: str, n: int, steps: int, seed: int = 0):
