@@ -4,18 +4,29 @@ A dataset on disk has one row per transition with the columns
 ``trajectory, t, state, action, reward, next_state, terminated, truncated,
 behaviour_logp``; vector observations or actions are spread over columns
 ``state_0 .. state_{d-1}`` (likewise ``next_state_k``, ``action_k``).
+
+The table is built and read as plain numpy columns (:meth:`TrajectoryBatch.to_columns`,
+:meth:`TrajectoryBatch.from_columns`), so that the stages can write and read Parquet with
+pyarrow alone (:meth:`~TrajectoryBatch.to_table`, :meth:`~TrajectoryBatch.from_table`);
+pandas (:meth:`~TrajectoryBatch.to_frame`, :meth:`~TrajectoryBatch.from_frame`) is
+imported only by those who ask for a DataFrame: it costs a third of a second at start-up.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
-import pandas as pd
 import torch
 
 from gamps_cli.errors import CorruptArtifactError
-from gamps_cli.validate import EnvBounds
+
+if TYPE_CHECKING:
+    import pandas as pd
+    import pyarrow as pa
+
+    from gamps_cli.validate import EnvBounds
 
 COLUMNS = ("trajectory", "t", "reward", "terminated", "truncated", "behaviour_logp")
 
@@ -58,8 +69,8 @@ class TrajectoryBatch:
         """The entries of a ``[N, T, ...]`` tensor at real transitions, in (i, t) order."""
         return x_NT[self.mask_NT]
 
-    def to_frame(self) -> pd.DataFrame:
-        """One row per real transition (see the module docstring for the columns)."""
+    def to_columns(self) -> dict[str, np.ndarray]:
+        """The table's columns, one entry per real transition (module docstring)."""
         m = self.mask_NT
         idx_i, idx_t = torch.nonzero(m, as_tuple=True)
         cols: dict[str, np.ndarray] = {
@@ -73,26 +84,56 @@ class TrajectoryBatch:
         cols["terminated"] = self.terminated_NT[m].numpy()
         cols["truncated"] = self.truncated_NT[m].numpy()
         cols["behaviour_logp"] = self.logp_b_NT[m].numpy()
-        return pd.DataFrame(cols)
+        return cols
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row per real transition (see the module docstring for the columns)."""
+        import pandas as pd
+
+        return pd.DataFrame(self.to_columns())
+
+    def to_table(self) -> pa.Table:
+        """:meth:`to_frame` as a pyarrow Table (the same columns and types), for Parquet."""
+        import pyarrow as pa
+
+        return pa.table(self.to_columns())
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame, source: str = "dataset", *, bounds: EnvBounds | None = None) -> "TrajectoryBatch":
-        """Inverse of :meth:`to_frame`; raises :class:`CorruptArtifactError` on bad tables:
-        missing columns, duplicate or missing time steps, non-finite floats, and -- given
-        the env's ``bounds`` (:func:`gamps_cli.validate.env_bounds`) -- states, actions or
-        time steps outside the env's ranges."""
-        missing = [c for c in COLUMNS if c not in df.columns]
+        """Inverse of :meth:`to_frame`: :meth:`from_columns` of the frame's columns."""
+        return cls.from_columns({str(c): df[c].to_numpy() for c in df.columns}, source, bounds=bounds)
+
+    @classmethod
+    def from_table(cls, table: pa.Table, source: str = "dataset", *, bounds: EnvBounds | None = None) -> "TrajectoryBatch":
+        """Inverse of :meth:`to_table` (e.g. ``pyarrow.parquet.read_table``'s result):
+        :meth:`from_columns` of the table's columns."""
+        return cls.from_columns({name: table.column(name).to_numpy() for name in table.column_names}, source,
+                                bounds=bounds)
+
+    @classmethod
+    def from_columns(cls, columns: Mapping[str, np.ndarray], source: str = "dataset", *,
+                     bounds: EnvBounds | None = None) -> "TrajectoryBatch":
+        """Inverse of :meth:`to_columns` (a mapping of equally long numpy columns);
+        raises :class:`CorruptArtifactError` on bad tables: missing columns, duplicate or
+        missing time steps, non-finite floats, and -- given the env's ``bounds``
+        (:func:`gamps_cli.validate.env_bounds`) -- states, actions or time steps outside
+        the env's ranges."""
+        df = {name: np.asarray(v) for name, v in columns.items()}
+        missing = [c for c in COLUMNS if c not in df]
         if missing or not _has(df, "state") or not _has(df, "action") or not _has(df, "next_state"):
             raise CorruptArtifactError(f"{source} lacks the columns {missing or 'state/action/next_state'}: "
                                        "delete it and rerun the stage that made it")
-        traj = df["trajectory"].to_numpy(np.int64)
-        t = df["t"].to_numpy(np.int64)
-        if len(df) == 0 or traj.min() < 0 or t.min() < 0:
+        rows = len(df["trajectory"])
+        if any(len(v) != rows for v in df.values()):
+            raise CorruptArtifactError(f"{source} has columns of different lengths: delete it and rerun the stage that made it")
+        traj = df["trajectory"].astype(np.int64)
+        t = df["t"].astype(np.int64)
+        if rows == 0 or traj.min() < 0 or t.min() < 0:
             raise CorruptArtifactError(f"{source} holds no transitions or negative indices: delete it and rerun the stage that made it")
         n, horizon = int(traj.max()) + 1, int(t.max()) + 1
         mask = torch.zeros(n, horizon, dtype=torch.bool)
         mask[traj, t] = True
-        if int(mask.sum()) != len(df) or bool((mask[:, 1:] & ~mask[:, :-1]).any()):
+        if int(mask.sum()) != rows or bool((mask[:, 1:] & ~mask[:, :-1]).any()):
             raise CorruptArtifactError(f"{source} has duplicate or missing time steps: delete it and rerun the stage that made it")
         check_content(df, traj, t, source, bounds)
 
@@ -105,16 +146,17 @@ class TrajectoryBatch:
         return cls(
             obs_NT=pad(_gather(df, "state")),
             act_NT=pad(_gather(df, "action")),
-            rew_NT=pad(df["reward"].to_numpy(np.float64)),
+            rew_NT=pad(df["reward"].astype(np.float64)),
             next_obs_NT=pad(_gather(df, "next_state")),
-            terminated_NT=pad(df["terminated"].to_numpy(bool)),
-            truncated_NT=pad(df["truncated"].to_numpy(bool)),
-            logp_b_NT=pad(df["behaviour_logp"].to_numpy(np.float64)),
+            terminated_NT=pad(df["terminated"].astype(bool)),
+            truncated_NT=pad(df["truncated"].astype(bool)),
+            logp_b_NT=pad(df["behaviour_logp"].astype(np.float64)),
             mask_NT=mask,
         )
 
 
-def check_content(df: pd.DataFrame, traj: np.ndarray, t: np.ndarray, source: str, bounds: EnvBounds | None) -> None:
+def check_content(df: Mapping[str, np.ndarray], traj: np.ndarray, t: np.ndarray, source: str,
+                  bounds: EnvBounds | None) -> None:
     """Every float finite, flags boolean, and with ``bounds``: time steps below the
     horizon, discrete states/actions integers in range, continuous observations of the
     env's dimension within its observation space (actions: finite only, datasets store
@@ -125,8 +167,7 @@ def check_content(df: pd.DataFrame, traj: np.ndarray, t: np.ndarray, source: str
         raise CorruptArtifactError(f"{source} holds {what}{at}: the file is corrupt or of another env; "
                                    "delete it and rerun the stage that made it")
 
-    for col in df.columns:
-        v = df[col].to_numpy()
+    for col, v in df.items():
         if col in ("terminated", "truncated") and v.dtype.kind != "b":
             corrupt(f"a {col} column of type {v.dtype}, not boolean")
         if v.dtype.kind == "f":
@@ -141,9 +182,9 @@ def check_content(df: pd.DataFrame, traj: np.ndarray, t: np.ndarray, source: str
         corrupt(f"a time step {t[i]} beyond the env's horizon {bounds.horizon}", i)
     if bounds.discrete:
         for name, n in (("state", bounds.n_states), ("next_state", bounds.n_states), ("action", bounds.n_actions)):
-            if name not in df.columns:
+            if name not in df:
                 corrupt(f"vector {name} columns where {bounds.env_id} has integer {name}s")
-            v = df[name].to_numpy()
+            v = df[name]
             if v.dtype.kind not in "iu":
                 corrupt(f"{name} values of type {v.dtype} where {bounds.env_id} has integer {name}s")
             bad = (v < 0) | (v >= n)
@@ -153,7 +194,7 @@ def check_content(df: pd.DataFrame, traj: np.ndarray, t: np.ndarray, source: str
         return
     for name, dim in (("state", bounds.obs_dim), ("next_state", bounds.obs_dim), ("action", bounds.act_dim)):
         v = _gather(df, name)
-        v = v.reshape(len(df), -1)
+        v = v.reshape(len(traj), -1)
         if v.shape[1] != dim:
             corrupt(f"{name} vectors of dimension {v.shape[1]} where {bounds.env_id} has {dim}")
         if v.dtype.kind != "f":
@@ -177,16 +218,16 @@ def _spread(cols: dict[str, np.ndarray], name: str, values: torch.Tensor) -> Non
             cols[f"{name}_{k}"] = arr[:, k]
 
 
-def _has(df: pd.DataFrame, name: str) -> bool:
-    return name in df.columns or f"{name}_0" in df.columns
+def _has(df: Mapping[str, np.ndarray], name: str) -> bool:
+    return name in df or f"{name}_0" in df
 
 
-def _gather(df: pd.DataFrame, name: str) -> np.ndarray:
-    if name in df.columns:
-        return df[name].to_numpy()
+def _gather(df: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    if name in df:
+        return df[name]
     k = 0
     parts = []
-    while f"{name}_{k}" in df.columns:
-        parts.append(df[f"{name}_{k}"].to_numpy())
+    while f"{name}_{k}" in df:
+        parts.append(df[f"{name}_{k}"])
         k += 1
     return np.stack(parts, axis=1)

@@ -109,6 +109,27 @@ def make_config(algo: str, env: str, n_trajectories: int, iterations: int, **ove
                        iterations=iterations, **base)
 
 
+def experiment_grid(exp, *, algo=None, n=None, iterations=None, seed=None, seeds=None,
+                    overrides: dict[str, Any] | None = None) -> tuple[list[TrainConfig], list[int]]:
+    """The training grid of an experiment (:class:`gamps_cli.config.Experiment`), as
+    ``gamps train --experiment`` runs it: its configs (sizes x algorithms, in that order)
+    and its seeds, with the command-line values ``algo``, ``n``, ``iterations``, ``seed``
+    or ``seeds`` and the setting ``overrides`` in place of the experiment's. No torch:
+    the reports and `gamps ls experiments` match stored runs against it."""
+    from gamps_cli import validate
+
+    algos = [validate.algorithm("--algo", algo)] if algo else list(exp.algos or ALGOS)
+    sizes = [validate.count("--n-trajectories", n)] if n is not None else list(exp.sizes or (exp.n_trajectories,))
+    iters = validate.count("--iterations", iterations) if iterations is not None else exp.iterations
+    if seed is not None and seeds is not None:
+        raise InvalidValueError("give --seed S or --seeds K, not both")
+    seed_list = ([validate.seed("--seed", seed)] if seed is not None
+                 else list(range(validate.count("--seeds", seeds) if seeds is not None else exp.runs)))
+    settings = {"policy_seed": exp.policy_seed, "q": exp.q, **exp.extra}
+    settings.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return [make_config(a, exp.env, size, iters, **dict(settings)) for size in sizes for a in algos], seed_list
+
+
 @dataclass(frozen=True)
 class IterationRecord:
     """What one iteration reports (``k = K`` is the final policy: return only)."""

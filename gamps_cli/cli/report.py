@@ -41,7 +41,7 @@ def table1(
 
     Example: gamps report table1 --format markdown
     """
-    from gamps_cli.domains import get_domain
+    from gamps_cli.domains import domain_info
     from gamps_cli.report.sources import evaluations_frame
     from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame, table1_wide
 
@@ -53,7 +53,7 @@ def table1(
     if exp is not None and not evals.empty:
         evals = evals[evals["q"] == exp.q]
     if evals.empty:
-        raise NotFoundError(f"no {get_domain(env).env_id} evaluations in the store" + (f" with n = {n}" if n else "")
+        raise NotFoundError(f"no {domain_info(env).env_id} evaluations in the store" + (f" with n = {n}" if n else "")
                             + (f" for experiment {exp.name!r}" if exp else "")
                             + ": run collect, fit-model and evaluate-gradient first")
     long = table1_frame(evals)
@@ -67,7 +67,7 @@ def table1(
             sys.stdout.write(wide.to_markdown(index=False) if _has_tabulate() else _markdown(wide))
             sys.stdout.write("\n")
         else:
-            t = Table(title=f"Table 1 — {get_domain(env).env_id} (mean ± 95% CI over runs)")
+            t = Table(title=f"Table 1 — {domain_info(env).env_id} (mean ± 95% CI over runs)")
             for c in ("method", "N", "q", "model fit", "metric", "measured", "paper", "runs"):
                 t.add_column(c, justify="right" if c in ("N", "q", "runs") else "left")
             for _, r in long.iterrows():

@@ -71,12 +71,12 @@ def _table1_section(store, exp):
     report table1 --experiment`); None when there are none."""
     import pandas as pd
 
-    from gamps_cli.domains import get_domain
+    from gamps_cli.domains import domain_info
     from gamps_cli.report.html import Section, Table
     from gamps_cli.report.sources import evaluations_frame
     from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame
 
-    if exp is not None and not get_domain(exp.env).discrete:
+    if exp is not None and not domain_info(exp.env).discrete:
         return None
     evals = evaluations_frame(store, experiment=exp, env=exp.env if exp is not None else None)
     if evals.empty:
@@ -84,7 +84,7 @@ def _table1_section(store, exp):
     if exp is not None:
         evals = evals[evals["q"] == exp.q]
     else:
-        evals = evals[[_is_tabular(e, get_domain) for e in evals["env_id"]]]
+        evals = evals[[_is_tabular(e) for e in evals["env_id"]]]
     tables = []
     for env_id, grp in evals.groupby("env_id", sort=True):
         long = table1_frame(grp)
@@ -102,11 +102,12 @@ def _table1_section(store, exp):
     return Section(title="Table 1", text=text, tables=tuple(tables))
 
 
-def _is_tabular(env_id: str, get_domain) -> bool:
+def _is_tabular(env_id: str) -> bool:
+    from gamps_cli.domains import domain_info
     from gamps_cli.errors import UnknownEnvError
 
     try:
-        return get_domain(env_id).discrete
+        return domain_info(env_id).discrete
     except UnknownEnvError:
         return False
 

@@ -1,19 +1,22 @@
 """Figures: learning curves (Figures 2 and 3) and the weight heatmaps (Figure 1b/1c).
 
 Each figure is split into a loader that returns a DataFrame and a plotter that returns a
-matplotlib ``Figure`` (object-oriented API, no pyplot global state).
+matplotlib ``Figure`` (object-oriented API, no pyplot global state). Matplotlib is
+imported by the plotters, torch and the gridworld by the weight heatmaps only: learning
+curves need neither torch nor the env.
 """
 
 from __future__ import annotations
 
-import pandas as pd
-import torch
-from matplotlib.figure import Figure
+from typing import TYPE_CHECKING
 
-from envs import gridworld as gw
-from gamps_cli.data import TrajectoryBatch
-from gamps_cli.policies import Policy
-from gamps_cli.weighting import gradient_aware_weights, ml_weights
+import pandas as pd
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from gamps_cli.data import TrajectoryBatch
+    from gamps_cli.policies import Policy
 
 ALGO_COLOURS = {"gamps": "tab:red", "ml": "tab:blue", "reinforce": "tab:green", "gpomdp": "tab:purple"}
 ALGO_LABELS = {"gamps": "GAMPS", "ml": "ML", "reinforce": "REINFORCE", "gpomdp": "G(PO)MDP"}
@@ -84,11 +87,11 @@ def _bootstrap_mean_band(r_NK, n_boot: int, confidence: float, seed: int):
 
 def env_name(env_id: str) -> str:
     """The short name of an env id (the id itself if no domain answers to it)."""
-    from gamps_cli.domains import get_domain
+    from gamps_cli.domains import domain_info
     from gamps_cli.errors import UnknownEnvError
 
     try:
-        return get_domain(env_id).name
+        return domain_info(env_id).name
     except UnknownEnvError:
         return str(env_id)
 
@@ -109,9 +112,10 @@ def plot_curves(agg: pd.DataFrame, title: str = "", *, bands: str = "std", confi
     algorithm and the settings that set it apart) its mean return per iteration and the
     band lo/hi, labelled with its number of runs. The figure's title names ``title``
     (the experiment, or "all stored runs"), the envs and what the bands are."""
+    from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    from gamps_cli.train import ALGOS
+    from gamps_cli.names import ALGOS
 
     panel_cols = [c for c in ("env_id", "n_trajectories") if c in agg.columns]
     line_cols = [c for c in agg.columns if c not in panel_cols and c not in _STAT_COLUMNS]
@@ -161,6 +165,11 @@ def plot_curves(agg: pd.DataFrame, title: str = "", *, bands: str = "std", confi
 def weight_mass(policy: Policy, batch: TrajectoryBatch, gamma: float, q: float = 2.0) -> pd.DataFrame:
     """Normalised mass per (s, a): the empirical state-action distribution (ML weighting)
     and the GAMPS weights, one row per (s, a)."""
+    import torch
+
+    from envs import gridworld as gw
+    from gamps_cli.weighting import gradient_aware_weights, ml_weights
+
     obs, act = batch.obs_NT[batch.mask_NT], batch.act_NT[batch.mask_NT]
     idx = obs * gw.N_ACTIONS + act
     out = {}
@@ -183,6 +192,10 @@ def plot_weights(mass: pd.DataFrame, actions: list[int], *, title: str = "", ope
     """Figure 1b/1c: 5x5 heatmaps, rows = (empirical, GAMPS), columns = actions; each
     map normalised by its maximum. The white line is the wall between the areas, broken
     at the ``openings`` (columns where "up" from row 2 enters row 1)."""
+    from matplotlib.figure import Figure
+
+    from envs import gridworld as gw
+
     fig = Figure(figsize=(4.3 * len(actions) + 1.0, 7.4), layout="constrained")
     axes = fig.subplots(2, len(actions), squeeze=False)
     for r, (name, label) in enumerate((("ml", "empirical δ (ML)"), ("gamps", "GAMPS weights η"))):

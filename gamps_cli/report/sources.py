@@ -117,20 +117,22 @@ def _check_status(status: str | None) -> str | None:
 
 
 def _env_id(env: str) -> str:
-    from gamps_cli.domains import get_domain
+    from gamps_cli.domains import domain_info
 
-    return get_domain(env).env_id
+    return domain_info(env).env_id
 
 
 def _experiment_cells(experiment, *, algo=None, n=None, iterations=None, seeds=None) -> list[tuple[str, int]]:
     """The (config hash, seed) cells of an experiment's training grid, in grid order."""
-    return [(sp.cfg.hash(), sp.seed) for sp in _experiment_specs(experiment, algo=algo, n=n, iterations=iterations, seeds=seeds)]
+    return [(cfg.hash(), s) for cfg, s in _experiment_grid(experiment, algo=algo, n=n, iterations=iterations, seeds=seeds)]
 
 
-def _experiment_specs(experiment, **overrides):
-    from gamps_cli.cli.train import experiment_specs
+def _experiment_grid(experiment, **overrides) -> list[tuple[Any, int]]:
+    """The (config, seed) pairs of an experiment's training grid, in grid order."""
+    from gamps_cli.train import experiment_grid
 
-    return experiment_specs(experiment, **overrides)
+    cfgs, seeds = experiment_grid(experiment, **overrides)
+    return [(cfg, s) for cfg in cfgs for s in seeds]
 
 
 def _latest_per_cell(runs) -> dict[tuple[str, int], Any]:
@@ -142,12 +144,12 @@ def grid_coverage(store, experiment, *, algo=None, n=None, iterations=None, seed
     """Per (algo, N) cell of an experiment's training grid: ``seeds`` (the grid's seed
     count) and ``finished`` (how many of its (config, seed) cells have a finished latest
     run in the store)."""
-    specs = _experiment_specs(experiment, algo=algo, n=n, iterations=iterations, seeds=seeds)
+    grid = _experiment_grid(experiment, algo=algo, n=n, iterations=iterations, seeds=seeds)
     latest = _latest_per_cell(store.runs())
     rows = []
-    for sp in specs:
-        r = latest.get((sp.cfg.hash(), sp.seed))
-        rows.append({"algo": sp.cfg.algo, "n_trajectories": sp.cfg.n_trajectories,
+    for cfg, seed in grid:
+        r = latest.get((cfg.hash(), seed))
+        rows.append({"algo": cfg.algo, "n_trajectories": cfg.n_trajectories,
                      "finished": int(r is not None and r.status == "finished")})
     df = pd.DataFrame(rows, columns=["algo", "n_trajectories", "finished"])
     g = df.groupby(["algo", "n_trajectories"], sort=False)["finished"]
@@ -308,7 +310,7 @@ def weights_frame(store, *, experiment=None, n: int | None = None, q: float | No
     GAMPS weight, at the behaviour policy (rho = 1), on lower-area transitions (rows 2-4).
     ``experiment``: its datasets (env, its sizes or N, policy seed, seeds 0..runs-1) and
     its q; ``n``: dataset size; ``q``: score-norm order (default the experiment's, else 2)."""
-    from gamps_cli.domains import get_domain
+    from gamps_cli.domains import domain_info, get_domain
     from gamps_cli.report.figures import weight_mass
 
     qv = float(q if q is not None else (experiment.q if experiment is not None else 2.0))
@@ -317,14 +319,15 @@ def weights_frame(store, *, experiment=None, n: int | None = None, q: float | No
     rows = []
     for ds in store.datasets(role="train"):
         try:
-            domain = get_domain(ds.env_id)
+            info = domain_info(ds.env_id)
         except UnknownEnvError:
             continue
-        if not domain.discrete or (n is not None and ds.n_trajectories != n):
+        if not info.discrete or (n is not None and ds.n_trajectories != n):
             continue
         if experiment is not None and not (ds.env_id == exp_env and ds.n_trajectories in exp_sizes
                                            and ds.policy_seed == experiment.policy_seed and ds.seed < experiment.runs):
             continue
+        domain = get_domain(ds.env_id)
         mass = weight_mass(domain.behaviour_policy(ds.policy_seed), store.load_dataset(ds), domain.gamma, qv)
         lower = mass["row"] >= LOWER_AREA_FIRST_ROW
         rows.append({"dataset_id": ds.id, "env_id": ds.env_id, "n_trajectories": ds.n_trajectories, "seed": ds.seed,

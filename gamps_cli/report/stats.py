@@ -71,10 +71,66 @@ def mean_ci(values, confidence: float = 0.95) -> tuple[float, float, int]:
         return math.nan, math.nan, 0
     if n == 1:
         return float(x[0]), math.nan, 1
-    from scipy import stats  # imported here: it costs half a second at start-up
-
-    half = stats.t.ppf((1 + confidence) / 2, n - 1) * x.std(ddof=1) / math.sqrt(n)
+    half = t_quantile((1 + confidence) / 2, n - 1) * x.std(ddof=1) / math.sqrt(n)
     return float(x.mean()), float(half), n
+
+
+T_CLOSED_FORM = (1000, 0.9999)
+"""Largest df and p for which :func:`t_quantile` inverts the closed form itself (beyond,
+more terms and a tail of 1 - p below 1e-4 would lose digits: scipy answers there)."""
+
+
+def t_quantile(p: float, df: int) -> float:
+    """The ``p`` quantile (``0.5 < p < 1``) of Student's t with integer ``df >= 1``
+    degrees of freedom, as ``scipy.stats.t.ppf(p, df)`` (within 1e-13 relative up to p =
+    0.995, 2e-12 up to 0.9999; tested)
+    without importing scipy, which costs from a fifth of a second (scipy.special) to a
+    second (scipy.stats) at start-up: `gamps report table1` needs only this quantile.
+
+    Newton's method, kept inside a bracket, on the closed form of the two-sided
+    probability (Abramowitz & Stegun 26.7.3-4): with ``theta = atan(t / sqrt(df))``,
+    ``c = cos theta``, ``s = sin theta``, ``P(|T| <= t)`` is ``s sum_{j < df/2} b_j c^(2j)``
+    for even df (``b_0 = 1``, ``b_j = b_{j-1} (2j-1)/(2j)``) and ``(2/pi) (theta + s c
+    sum_{j < (df-1)/2} a_j c^(2j))`` for odd df (``a_0 = 1``, ``a_j = a_{j-1} 2j/(2j+1)``);
+    its derivative is twice the t density. Beyond :data:`T_CLOSED_FORM`: scipy.special's
+    ``stdtrit`` (the function behind ``scipy.stats.t.ppf``)."""
+    if not 0.5 < p < 1 or int(df) != df or df < 1:
+        raise InvalidValueError(f"the t quantile needs 0.5 < p < 1 and an integer df >= 1, got p = {p!r}, df = {df!r}")
+    df = int(df)
+    if df > T_CLOSED_FORM[0] or p > T_CLOSED_FORM[1]:
+        from scipy.special import stdtrit
+
+        return float(stdtrit(df, p))
+    target = 2 * p - 1
+    even, terms, root = df % 2 == 0, df // 2 if df % 2 == 0 else (df - 1) // 2, math.sqrt(df)
+
+    def two_sided(t: float) -> float:
+        theta = math.atan(t / root)
+        c, s = math.cos(theta), math.sin(theta)
+        c2, a, total = c * c, 1.0, 0.0
+        for j in range(terms):
+            if j:
+                a *= c2 * ((2 * j - 1) / (2 * j) if even else (2 * j) / (2 * j + 1))
+            total += a
+        return s * total if even else 2 / math.pi * (theta + s * c * total)
+
+    log_norm = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    lo, hi = 0.0, 1.0
+    while two_sided(hi) < target:
+        lo, hi = hi, 2 * hi
+    t = 0.5 * (lo + hi)
+    for _ in range(200):
+        err = two_sided(t) - target
+        if err == 0:
+            return t
+        lo, hi = (t, hi) if err < 0 else (lo, t)
+        nxt = t - err / (2 * math.exp(log_norm - (df + 1) / 2 * math.log1p(t * t / df)))
+        if not lo < nxt < hi:
+            nxt = 0.5 * (lo + hi)
+        if abs(nxt - t) <= 1e-15 * nxt:
+            return nxt
+        t = nxt
+    return t
 
 
 def _statistic_rows(x_BN: np.ndarray, statistic: str) -> np.ndarray:
