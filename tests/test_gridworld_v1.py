@@ -159,7 +159,7 @@ def test_adam_fit_is_torch_adam_step_for_step():
                 lp = torch.log(P[batch.obs_NT, batch.act_NT, batch.next_obs_NT])
                 (-(torch.where(batch.mask_NT, lp, torch.zeros_like(lp)) * w).sum()).backward()
                 opt.step()
-            np.testing.assert_allclose(W_ours, W.detach().numpy(), rtol=0, atol=1e-10)
+            np.testing.assert_allclose(W_ours, W.detach().numpy(), rtol=0, atol=1e-12)  # measured: 5e-14
 
 
 def test_adam_fit_stops_short_of_the_exact_argmax():

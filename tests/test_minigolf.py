@@ -488,9 +488,10 @@ def test_weights_pull_the_fit_to_the_weighted_regime(two_regimes):
 ])
 def test_weighted_fit_reaches_the_optimum(two_regimes, name):
     """The fit is the argmax of the weighted likelihood (Eq. 2): BFGS from the fitted
-    parameters cannot lower the weighted NLL by more than 1e-5. Measured gaps: < 1e-15 with
-    the Adam + L-BFGS fit; the earlier Adam-only fit (patience 20) stopped after 21 steps at
-    its weighted-least-squares start on "far" (gap 5.8e-4, reported converged)."""
+    parameters cannot lower the weighted NLL by more than 1e-5. Measured gaps: < 5e-16 with
+    the Newton fit (4-11 iterations), < 1e-15 with the Adam + L-BFGS fit before it (issue
+    11); the earlier Adam-only fit (patience 20) stopped after 21 steps at its
+    weighted-least-squares start on "far" (gap 5.8e-4, reported converged)."""
     x, a, d, near, weights, fits = two_regimes
     model, res = fits[name]
     w = (weights[name] / weights[name].sum()).numpy()
@@ -652,9 +653,9 @@ def test_every_gamps_fit_of_the_run_reaches_the_optimum(runs, batch50):
     """Eq. 2: the model of iteration k maximises the weighted likelihood at theta_k. The
     weights at theta_k are rebuilt from the checkpoints (theta_k is in checkpoint k-1, the
     model fitted at theta_k in checkpoint k); BFGS from the fitted parameters may not lower
-    the weighted NLL by more than 1e-4. Measured gaps: < 2e-15 at every k with the Adam +
-    L-BFGS fit; the earlier Adam-only fit (patience 20) kept the previous model at k = 9
-    (gap 0.021)."""
+    the weighted NLL by more than 1e-4. Measured gaps: < 3e-16 at every k with the Newton
+    fit (5-10 iterations), < 2e-15 with the Adam + L-BFGS fit before it (issue 11); the
+    earlier Adam-only fit (patience 20) kept the previous model at k = 9 (gap 0.021)."""
     cfg, records, ckpts = runs["gamps"]
     m = batch50.mask_NT
     x, a = batch50.obs_NT[m][:, 0].numpy(), batch50.act_NT[m][:, 0].numpy()

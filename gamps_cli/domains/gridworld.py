@@ -362,7 +362,8 @@ def simplex_argmax(w: np.ndarray, C: np.ndarray, *, max_iter: int = 100) -> tupl
     is consistent with get 0 at once; at the end, probabilities below 1e-12 of clearly
     inactive effects (``grad_m < 1 - 1e-6``) are set to exactly 0 when that keeps the
     objective finite and within 1e-15. The KKT residual returned is
-    ``max(max_m |p_m (grad_m - 1)|, max_m (grad_m - 1)^+)`` (0 at the optimum)."""
+    ``max(max_m |p_m (grad_m - 1)|, max_{m: p_m = 0} (grad_m - 1)^+)`` (0 at the optimum):
+    the gradient in the softmax logits, and the gain an effect held at exactly 0 would bring."""
     w = np.asarray(w, dtype=np.float64)
     w = w / w.sum()
     C = np.asarray(C, dtype=np.float64)
@@ -414,4 +415,4 @@ def simplex_argmax(w: np.ndarray, C: np.ndarray, *, max_iter: int = 100) -> tupl
         if (lik_q > 0).all() and float(w @ np.log(lik_q)) >= float(w @ np.log(Cu @ p)) - 1e-15:
             p, grad = q, Cu.T @ (w / lik_q)
     out[used] = p
-    return out, it, max(float(np.abs(p * (grad - 1.0)).max()), float(np.maximum(grad - 1.0, 0.0).max()))
+    return out, it, max(float(np.abs(p * (grad - 1.0)).max()), float(np.maximum(grad - 1.0, 0.0)[p == 0].max(initial=0.0)))

@@ -317,10 +317,10 @@ def newton_fit(nll: _WeightedGaussianNLL, V0: np.ndarray, *, max_iter: int = 100
     the gradient). So f decreases monotonically whatever the start and the curvature (the
     Gaussian likelihood is not convex in ``(mu, log sigma)``), and the rectification's
     kink (``d > 0`` vs ``d = 0``) is no kink in the parameters: each transition's branch is
-    fixed by its data. Stops at a gradient below ``gtol``, or when an accepted step lowers
-    f by less than 1e-15 relative while undamped (machine precision: the optimum) or at
-    the largest damping (against the box, when the likelihood is unbounded), or when no
-    step lowers f, or after ``max_iter`` iterations."""
+    fixed by its data. Stops at a gradient below ``gtol``, or when the accepted step
+    lowers f by less than 1e-15 relative (machine precision: with weights spanning 1e-30
+    to 1 the gradient's rounding floor can be 1e-9), or when no step lowers f, or after
+    ``max_iter`` iterations (where the likelihood is unbounded, against the box)."""
     V = np.array(V0, dtype=np.float64)
     f, g, H = nll.derivatives(V)
     lam, it = 0.0, 0
@@ -348,8 +348,8 @@ def newton_fit(nll: _WeightedGaussianNLL, V0: np.ndarray, *, max_iter: int = 100
             break
         V, f_old = V_new, f
         f, g, H = nll.derivatives(V)
-        if f_old - f <= 1e-15 * max(1.0, abs(f)) and (lam <= 1e-6 or lam >= 1e16):
-            break  # a (near-)Newton step, or the most damped one, gains nothing: done
+        if f_old - f <= 1e-15 * max(1.0, abs(f)):
+            break  # the step gained nothing above rounding: the optimum to machine precision
         lam = 0.0 if lam <= 1e-6 else lam / 100.0
     return V, f, it, float(np.abs(g).max())
 
