@@ -245,7 +245,9 @@ def bench_iteration(env: str = "gridworld", n: int = 1000, iterations: int = 30)
     (:mod:`gamps_cli.bench_reference`: the same steps, the same data, its own Adam path,
     which is ours to rounding), interleaved iteration by iteration. The first iteration
     of each is a warm-up (imports, the minigolf fit's cold start), not counted. ``ratio``:
-    ours / reference, per iteration."""
+    ours / reference, per iteration, of the wall times; ``cpu_ratio``: of the thread's
+    CPU times (``cpu`` among the phases), which a busy machine moves less (time waiting
+    for a core is not counted; the caches shared with other processes still are)."""
     import numpy as np
 
     _one_torch_thread()
@@ -268,23 +270,27 @@ def bench_iteration(env: str = "gridworld", n: int = 1000, iterations: int = 30)
     opt = br.Adam(prob.policy_lr, prob.policy_betas)
     ours: dict[str, list[float]] = {}
     ref: dict[str, list[float]] = {}
-    ratio = []
+    ratio, cpu_ratio = [], []
     load0 = _load()
     for k in range(iterations):
+        c0 = time.thread_time()
         rec, _ = loop.step()
+        c1 = time.thread_time()
         out = ref_iteration(theta, opt)
+        c2 = time.thread_time()
         theta = out["theta"]
         if k == 0:
             continue
-        for d, times in ((ours, rec.times), (ref, out["times"])):
-            for name, v in times.items():
+        for d, times, cpu in ((ours, rec.times, c1 - c0), (ref, out["times"], c2 - c1)):
+            for name, v in {**times, "cpu": cpu}.items():
                 d.setdefault(name, []).append(v)
         ratio.append(rec.times["total"] / out["times"]["total"])
+        cpu_ratio.append((c1 - c0) / (c2 - c1))
     drift = float(np.abs(theta - loop.theta.detach().numpy()).max())
     return {"env": env, "n_trajectories": n, "transitions": batch.n_transitions, "iterations": iterations - 1,
             "ours_ms": {k: stats(v, 1e3) for k, v in ours.items()},
             "reference_ms": {k: stats(v, 1e3) for k, v in ref.items()},
-            "ratio": stats(ratio), "reference_theta_drift": drift, "load_before": load0, "load_after": _load()}
+            "ratio": stats(ratio), "cpu_ratio": stats(cpu_ratio), "reference_theta_drift": drift, "load_before": load0, "load_after": _load()}
 
 
 # --------------------------------------------------------------------------- grids
@@ -599,6 +605,7 @@ def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
         if key in results:
             it = results[key]
             add(key, label, "ms", it["ours_ms"]["total"], TARGETS[target], it["ratio"]["median"], "x numpy reference")
+            rows[-1]["relative_cpu"] = it["cpu_ratio"]["median"]
             add(f"{key}:reference", "  numpy reference of the same step", "ms", it["reference_ms"]["total"])
     for key, label, env, target in (("figure2", "`figure2` grid (320 runs x 30 iterations, 2 workers, through the CLI)", "gridworld", "figure2_grid_s"),
                                     ("figure3_minigolf", "`figure3-minigolf` grid (40 runs x 30 iterations, 2 workers)", "minigolf", "figure3_minigolf_grid_s")):
@@ -659,6 +666,8 @@ def _relative(r: dict[str, Any]) -> str:
     v = r["relative"]
     if r["relative_to"].startswith("ref. iterations"):
         return f"{v:.0f} {r['relative_to']}"
+    if "relative_cpu" in r:
+        return f"{v:.2f} x {r['relative_to'].removeprefix('x ')} (CPU time: {r['relative_cpu']:.2f} x)"
     return f"{v:.2f} x {r['relative_to'].removeprefix('x ')}"
 
 
@@ -705,8 +714,9 @@ def print_details(results: dict[str, Any]) -> None:
                 print(f"{it['env']} iteration phases, {who} (median ms): "
                       + ", ".join(f"{k} {v['median']:.2f}" for k, v in ph.items() if k != "total"))
             print(f"  ratio ours / reference per iteration: median {it['ratio']['median']:.3f} "
-                  f"(IQR {it['ratio']['q1']:.3f}-{it['ratio']['q3']:.3f}); load average {it['load_before']:.1f} -> "
-                  f"{it['load_after']:.1f}")
+                  f"(IQR {it['ratio']['q1']:.3f}-{it['ratio']['q3']:.3f}), of the CPU times "
+                  f"{it['cpu_ratio']['median']:.3f} (IQR {it['cpu_ratio']['q1']:.3f}-{it['cpu_ratio']['q3']:.3f}); "
+                  f"load average {it['load_before']:.1f} -> {it['load_after']:.1f}")
     for key in ("figure2", "figure3_minigolf"):
         if key in results:
             b = results[key]["breakdown_s"]
@@ -820,7 +830,9 @@ def main(argv: list[str] | None = None) -> int:
     print_table(rows)
     print_details(ok_results)
     out.write_text(json.dumps(results, indent=2, default=str))
-    out.with_suffix(".md").write_text(markdown_table(rows))
+    caption = (f"Measured {results['started'][:16].replace('T', ' ')} UTC on {platform.node()} ({os.cpu_count()} CPUs, "
+               f"load average {results['machine']['load_average'][0]:.1f} at the start), code {results['code_version']}.\n\n")
+    out.with_suffix(".md").write_text(caption + markdown_table(rows))
     print(f"saved {out} and {out.with_suffix('.md')}")
     errors = [k for k, v in results.items() if isinstance(v, dict) and "error" in v]
     for k in errors:
