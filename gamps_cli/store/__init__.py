@@ -1,9 +1,10 @@
 """The results store: a database through SQLAlchemy 2 and the artifact files beside it.
 
-- Database: ``sqlite:///<home>/gamps.db`` unless another SQLAlchemy URL is given; tables
-  ``datasets``, ``models``, ``evaluations``, ``runs``, ``iterations`` and ``gamps_meta``
-  (the schema version). Every row carries its config (JSON), seed, code version,
-  package versions and creation time.
+- Database: ``sqlite:///<home>/gamps.db`` unless another SQLAlchemy URL is given, e.g. a
+  PostgreSQL server shared by several hosts (``postgresql+psycopg://user@host:port/db``,
+  the same schema and migrations); tables ``datasets``, ``models``, ``evaluations``,
+  ``runs``, ``iterations`` and ``gamps_meta`` (the schema version). Every row carries its
+  config (JSON), seed, code version, package versions and creation time.
 - Artifacts under ``<home>``: datasets as Parquet (``datasets/``), fitted models as
   torch files (``models/``), checkpoints (``checkpoints/``). Each is written to a
   temporary file and renamed into place (never half-written); its sha256 is kept in the
@@ -19,6 +20,11 @@
   contention) and is retried with exponential backoff while the database is locked.
   Schema creation and each migration step run under that lock and re-check the version
   inside it, so two processes opening one store never both create or migrate it.
+  PostgreSQL: writers in READ COMMITTED (each write an insert that a unique index
+  decides or a compare-and-set update), readers in one READ ONLY REPEATABLE READ
+  snapshot, serialization failures, deadlocks and lock timeouts retried, schema changes
+  under an advisory lock (:mod:`~gamps_cli.store.dialects`). The artifacts stay files
+  under ``--home``: hosts that share the database share that directory.
 - Runs under way hold a lease (owner host and pid, heartbeat time): iterations and the
   final status are written only by the lease holder; :meth:`Store.lease_holder` tells
   whether another live process holds a run.
