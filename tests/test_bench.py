@@ -30,7 +30,8 @@ def test_figures_targets_and_relative_figures():
                                          ("gamps --help", 0.25), ("gamps train --help", 0.35), ("gamps ls runs", 0.5),
                                          ("gamps ls experiments", 0.5), ("gamps report table1", 0.9),
                                          ("gamps collect gridworld --n 10", 1.2))}
-    it = {"ours_ms": {"total": _st(5.0)}, "reference_ms": {"total": _st(200.0)}, "ratio": _st(0.025)}
+    it = {"ours_ms": {"total": _st(5.0)}, "reference_ms": {"total": _st(200.0)}, "ratio": _st(0.025),
+          "cpu_ratio": _st(0.03)}
     mg = {"ours_ms": {"total": _st(8.0)}, "reference_ms": {"total": _st(10.0)}, "ratio": _st(0.8)}
     results = {"startup": {"seconds": su}, "table1_cli": {"total_s": _st(12.0)}, "table1": {"total_s": _st(2.0)},
                "iteration_gridworld": it, "iteration_minigolf": mg, "figure2": {"wall_s": _st(80.0)},
@@ -43,12 +44,13 @@ def test_figures_targets_and_relative_figures():
     assert rows["startup:gamps ls runs"]["relative"] == pytest.approx(0.5)
     assert rows["make_table1"]["ok"] is False and rows["make_table1"]["relative"] == pytest.approx(12.0)
     assert rows["iteration_gridworld"]["ok"] is False and rows["iteration_gridworld"]["relative"] == pytest.approx(0.025)
-    assert rows["iteration_minigolf"]["ok"] is True
+    assert rows["iteration_gridworld"]["relative_cpu"] == pytest.approx(0.03)
+    assert rows["iteration_minigolf"]["ok"] is True and "relative_cpu" not in rows["iteration_minigolf"]
     assert rows["table1_in_process"]["relative"] == pytest.approx(10.0)  # 2 s / 200 ms
     assert rows["figure2"]["ok"] is True and rows["figure2"]["relative"] == pytest.approx(400.0)
     assert rows["figure3_minigolf"]["ok"] is False and rows["figure3_minigolf"]["relative"] == pytest.approx(2000.0)
     md = bench.markdown_table(list(rows.values()))
-    assert md.count("\n") == len(rows) + 2 and "MISSED" in md and "x numpy reference" in md
+    assert md.count("\n") == len(rows) + 2 and "MISSED" in md and "x numpy reference (CPU time: 0.03 x)" in md
     bench.print_table(list(rows.values()))
 
 
