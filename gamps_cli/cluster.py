@@ -26,8 +26,12 @@ loopback, one thread each) is started for the command and closed after it.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import queue
+import signal
+import sys
+import threading
 import time
 from collections import OrderedDict, deque
 from contextlib import contextmanager
@@ -80,7 +84,7 @@ def dask_client(scheduler: str | None, workers: int | None = None) -> Iterator[A
     if scheduler is None:
         n = workers or os.cpu_count() or 1
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR, env=dict(WORKER_ENV),
+                               dashboard_address=":0", silence_logs=logging.ERROR, env=dict(WORKER_ENV),
                                preload=["gamps_cli.cluster"])  # runs dask_setup in each worker
         client = Client(cluster)
     else:
@@ -119,12 +123,28 @@ def dask_setup(worker) -> None:
     process group) to the driver, which stops the sweep at a chunk boundary and closes
     them; and they die with the driver, even when it is killed with SIGKILL (their parent
     is the driver, whose nannies started them)."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from gamps_cli.runner import _die_with_parent
+    die_with_parent(os.getppid())
 
-    _die_with_parent(os.getppid())
+
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make this process end when its parent does, however the parent ends."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    else:
+        def watch() -> None:
+            while os.getppid() == parent_pid:
+                threading.Event().wait(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="gamps-parent-watch", daemon=True).start()
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(1)
 
 
 def _slots(client) -> int:

@@ -18,7 +18,7 @@ from gamps_cli.domains import Domain, check_positive, data_rng, get_domain
 from gamps_cli.errors import InvalidValueError, MismatchError
 from gamps_cli.train import iteration_generator
 from gamps_cli.domains.gridworld import GridworldEffectModel
-from gamps_cli.store import DatasetRow, EvaluationRow, ModelRow, Store
+from gamps_cli.store import DatasetRow, EvaluationRow, ModelRow, Store, model_bytes
 from gamps_cli.weighting import check_weighting, transition_weights
 
 Progress = Callable[[str], None]
@@ -163,7 +163,7 @@ def fit_models(
                       "optimiser": fit["optimiser"], "converged": fit["converged"], **fit_settings}
             # created is False when another process stored this fit meanwhile
             row, created = store.get_or_add_model(dataset=ds, kind=fit["kind"], weighting=weighting, q=q,
-                                                  state=fit["state"], fit_loss=fit["loss"],
+                                                  state=_state(fit["state"]), fit_loss=fit["loss"],
                                                   fit_iterations=fit["iterations"], config=config,
                                                   fit_settings=fit_settings)
         out.append(Made("model", row.id, created, {"dataset_id": ds.id, "weighting": weighting, "q": q,
@@ -192,8 +192,17 @@ def fit_task(t: FitTask) -> dict:
     fit = model.fit(batch, w)
     optimiser = (("em+slsqp" if model.fit_method == "exact" else "adam") if isinstance(model, GridworldEffectModel)
                  else "adam+lbfgs")
-    return {"kind": model.kind, "state": model.state_dict(), "loss": fit.loss, "iterations": fit.iterations,
-            "converged": fit.converged, "optimiser": optimiser}
+    # the state as the store's bytes: tensors that share storage (views) keep sharing it on the way back
+    return {"kind": model.kind, "state": model_bytes(model.state_dict()), "loss": fit.loss,
+            "iterations": fit.iterations, "converged": fit.converged, "optimiser": optimiser}
+
+
+def _state(data: bytes) -> dict:
+    import io
+
+    import torch
+
+    return torch.load(io.BytesIO(data), weights_only=True)
 
 
 def _home(store: Store) -> str:

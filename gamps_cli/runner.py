@@ -32,7 +32,6 @@ Lifecycle:
 from __future__ import annotations
 
 import collections
-import ctypes
 import multiprocessing as mp
 import os
 import signal
@@ -46,6 +45,7 @@ from typing import Any, Callable, Iterator
 import sqlalchemy as sa
 import torch
 
+from gamps_cli.cluster import die_with_parent as _die_with_parent  # the workers of both executors
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.errors import GampsError, InvalidValueError
@@ -368,26 +368,6 @@ def _execute_here(store: Store, jobs: list[Job], write, end, stop: _Stop) -> Non
 
 
 # ---------------------------------------------------------------------------- worker processes
-PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Make this process end when its parent does, however the parent ends."""
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
-            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
-    else:
-        def watch() -> None:
-            while os.getppid() == parent_pid:
-                threading.Event().wait(1.0)
-            os._exit(1)
-
-        threading.Thread(target=watch, name="gamps-parent-watch", daemon=True).start()
-    if os.getppid() != parent_pid:  # the parent died before the line above took effect
-        os._exit(1)
-
-
 def _worker_main(conn, parent_pid: int) -> None:
     """A worker: dies with its parent; leaves SIGINT/SIGTERM to the parent (which stops
     it at an iteration boundary); runs the jobs it is sent, sending every iteration, then
