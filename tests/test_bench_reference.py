@@ -6,10 +6,11 @@ Gridworld: everything is deterministic, so the reference's gradient must equal t
 to 1e-8 (it does to ~1e-15: the two Adam fits differ only in summation order, pooled vs
 per transition). Minigolf: the random draws of the loop's rollouts and evaluation are
 passed to the reference (common random numbers), so Q, the return and the gradient agree
-to rounding given the same model; the two model fits (ours: Adam then torch's L-BFGS,
-stopped at a gradient below 1e-6; the reference: scipy's L-BFGS-B) reach the same argmax
-within 1e-5 in the parameters, so the whole iteration's gradient is compared to a relative
-1e-4 (measured: ~1e-15; a termination flipped by the fit's last digits would move it).
+to rounding given the same model; the two model fits (the domain's own solver and the
+reference's scipy L-BFGS-B, both warm-started from the same parameters) reach the same
+argmax within 1e-5 in the parameters, so the whole iteration's gradient is compared to a
+relative 1e-4 (measured: ~1e-14; a termination flipped by the fits' last digits would
+move it).
 """
 
 from __future__ import annotations
