@@ -27,7 +27,7 @@ from gamps_cli import pipeline
 from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.report import sources, summary, tables
 from gamps_cli.runner import RunSpec, execute, plan
-from gamps_cli.store import Store, StoreBusyError
+from gamps_cli.store import LeaseLostError, Store, StoreBusyError
 from gamps_cli.train import make_config
 from postgres import BACKENDS
 from processes import gamps, run_at_once, one_torch_thread  # noqa: F401 (an autouse fixture)
@@ -219,6 +219,40 @@ def test_insert_or_get_of_one_identity_at_once_makes_one_row(tmp_path, db_url, w
         (row,) = store.datasets()
         assert row.id == got[0]["id"] and store.artifact_ok(row)
         assert [p.name for p in (at.home / "datasets").iterdir()] == [Path(row.path).name]  # no stray or temporary file
+
+
+def _take_over(at: Where, out: Path, i: int) -> None:
+    store = open_store(at)
+    (run,) = store.runs()
+    won = store.take_over_run(run)
+    if won:  # the winner writes an iteration: it holds the lease
+        store.record_iteration(run.id, k=0, ret=float(i), grad_norm=None, ess=None, fit_loss=None, times={},
+                               iterations_done=1, checkpoint=b"c%d" % i)
+    (out / f"take-{i}.json").write_text(json.dumps({"won": won}))
+
+
+def test_one_of_many_processes_taking_over_a_run_gets_it(tmp_path, db_url):
+    """An interrupted run, six processes taking it over at one instant (a compare-and-set
+    update): one holds it and writes its iteration; the others' writes are refused and
+    leave nothing; the run's lease and row are the winner's."""
+    at = Where(tmp_path / "home", db_url)
+    store = open_store(at)
+    run = store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={}, config_hash="h",
+                        experiment=None)
+    assert store.end_run(run.id, "interrupted", "test")
+    run_at_once([lambda i=i: _take_over(at, tmp_path, i) for i in range(6)])
+    won = [i for i in range(6) if json.loads((tmp_path / f"take-{i}.json").read_text())["won"]]
+    assert len(won) == 1, won
+    row = store.get_run(run.id)
+    assert row.status == "running" and row.lease_pid is not None and row.checkpoint == b"c%d" % won[0]
+    assert store.iterations_frame([run.id])["return"].tolist() == [float(won[0])]
+    with pytest.raises(LeaseLostError, match=f"run {run.id} is no longer leased to this process"):
+        store.record_iteration(run.id, k=1, ret=9.0, grad_norm=None, ess=None, fit_loss=None, times={},
+                               iterations_done=2, checkpoint=b"late")
+    assert not store.end_run(run.id, "finished")
+    after = store.get_run(run.id)
+    assert (after.status, after.iterations_done, after.checkpoint) == ("running", 1, b"c%d" % won[0])
+    assert len(store.iterations_frame([run.id])) == 1
 
 
 # =========================================================================== locked database
