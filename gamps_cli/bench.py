@@ -747,8 +747,11 @@ def print_details(results: dict[str, Any]) -> None:
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    """Leaves of a nested dict by dotted path (statistics, which the table shows, left out)."""
     if not isinstance(d, dict):
         return {prefix or "value": round(d, 4) if isinstance(d, float) else d}
+    if "median" in d and "n" in d:
+        return {}
     out: dict[str, Any] = {}
     for k, v in d.items():
         out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
@@ -798,7 +801,7 @@ def main(argv: list[str] | None = None) -> int:
         "figure3_minigolf": lambda: bench_grid_cli("figure3-minigolf", 2, reps),
         "swimmer": _swimmer_in_fresh_process,
         "other_benches": lambda: bench_hooks(quick=quick, skip_cluster=args.skip_cluster, pg_url=args.pg_url,
-                                             writes=200 if quick else 2000),
+                                             writes=200 if quick else 500),
     }
     cli = {"startup", "table1_cli", "figure2", "figure3_minigolf"}
     if args.only:
