@@ -137,7 +137,8 @@ def run_timed(argv: list[str], *, stdout_path: Path | None = None, cwd: str | No
 def bench_startup(repeats: int = 10) -> dict[str, Any]:
     """Wall times of short ``gamps`` processes (the console script), each after one
     warm-up run, the commands interleaved round by round so that a change of load meets
-    all of them; beside a bare ``python -c "import torch"`` and ``python -c pass``.
+    all of them; beside a bare ``python -c "import torch"``, ``python -c pass`` and ``python
+    -c "import gamps_cli.runner"`` (what a spawned worker imports before it takes a job).
     ``report table1`` reads a small store (``regression-table1``: 3 runs of 300 + 300
     trajectories, made first); ``collect gridworld --n 10`` collects a new dataset each
     time (a new ``--seed``)."""
@@ -151,6 +152,7 @@ def bench_startup(repeats: int = 10) -> dict[str, Any]:
         cmds: dict[str, Callable[[], list[str]]] = {
             "python -c pass": lambda: [sys.executable, "-c", "pass"],
             'python -c "import torch"': lambda: [sys.executable, "-c", "import torch"],
+            'python -c "import gamps_cli.runner"': lambda: [sys.executable, "-c", "import gamps_cli.runner"],
             "gamps --help": lambda: g + ["--help"],
             "gamps train --help": lambda: g + ["train", "--help"],
             "gamps ls runs": lambda: g + h + ["ls", "runs"],
@@ -334,9 +336,13 @@ def grid_breakdown(home: str, t_launch: float, wall: float, workers: int) -> dic
       transaction each), estimated as the iteration rows x the median of the same writes
       replayed on a fresh store (:func:`replay_writes`); the parent writes while the
       workers compute, so this costs wall time only as far as it competes for the cores;
+    - ``checkpoints``: the workers' serialisation of the loop state after every iteration
+      (``train.save_state``, outside the phase times), the iteration rows x the median
+      time of saving a stored checkpoint again; ``checkpoints_per_worker`` divides by
+      the workers;
     - ``teardown``: the last iteration row to the process's exit;
-    - ``other``: the rest of the wall time (pipes, checkpoint serialisation in the workers,
-      the parent's writes where they hold the workers up, the last runs' imbalance).
+    - ``other``: the rest of the wall time (pipes, the parent's writes where they hold
+      the workers up, other processes on the machine, the last runs' imbalance).
     """
     import sqlalchemy as sa
 
@@ -356,16 +362,39 @@ def grid_breakdown(home: str, t_launch: float, wall: float, workers: int) -> dic
     evaluation = sum(float(r.times.get("evaluate", 0.0)) for r in its if r.times)
     write = replay_writes(store, its, min(300, len(its)), checkpoint_bytes=int(statistics.median(ck)) if ck else 0)
     store_writes = write["per_write_s"]["median"] * len(its)
+    save = _checkpoint_save_s(store)
     out = {"runs": len(run_t), "iteration_rows": len(its), "datasets": len(ds), "wall": wall,
            "to_first_dataset": t_first_ds - t_launch, "planning": t_last_run - t_first_ds,
            "worker_startup_median": statistics.median(worker_startup), "worker_startup_max": max(worker_startup),
            "compute": compute, "evaluation": evaluation,
            "compute_per_worker": compute / workers, "evaluation_per_worker": evaluation / workers,
            "store_writes": store_writes, "teardown": t_launch + wall - max(t_its),
+           "checkpoints": save * len(its), "checkpoints_per_worker": save * len(its) / workers,
            "store_write_ms": 1e3 * write["per_write_s"]["median"], "checkpoint_bytes": write["checkpoint_bytes"]}
     out["other"] = (wall - out["to_first_dataset"] - out["planning"] - out["worker_startup_max"]
-                    - out["compute_per_worker"] - out["evaluation_per_worker"] - out["teardown"])
+                    - out["compute_per_worker"] - out["evaluation_per_worker"] - out["checkpoints_per_worker"]
+                    - out["teardown"])
     return out
+
+
+def _checkpoint_save_s(store, repeats: int = 30) -> float:
+    """Median time of ``train.save_state`` on the loop states a grid stored (one per
+    algorithm: their checkpoints differ in size)."""
+    import sqlalchemy as sa
+
+    from gamps_cli.store import RunRow
+    from gamps_cli.train import load_state, save_state
+
+    with store.reading() as s:
+        blobs = {algo: ck for algo, ck in s.execute(sa.select(RunRow.algo, RunRow.checkpoint)) if ck}
+    states = [load_state(b) for b in blobs.values()]
+    times = []
+    for _ in range(repeats):
+        for st in states:
+            t0 = time.perf_counter()
+            save_state(st)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times) if times else 0.0
 
 
 def replay_writes(source, iteration_rows, n: int, checkpoint_bytes: int) -> dict[str, Any]:
@@ -727,7 +756,8 @@ def print_details(results: dict[str, Any]) -> None:
                   f"+ worker start-up {m['worker_startup_max']:.2f} (median of the workers {m['worker_startup_median']:.2f}) "
                   f"+ compute {m['compute_per_worker']:.1f} + evaluation {m['evaluation_per_worker']:.1f} "
                   f"(the sums over all runs, {m['compute']:.1f} + {m['evaluation']:.1f} s, over the "
-                  f"{results[key]['workers']} workers) + teardown {m['teardown']:.2f} "
+                  f"{results[key]['workers']} workers) + checkpoints {m['checkpoints_per_worker']:.1f} "
+                  f"+ teardown {m['teardown']:.2f} "
                   f"+ other {m['other']:.1f}; the parent's store writes {m['store_writes']:.1f} s "
                   f"({m['iteration_rows']:.0f} rows x {m['store_write_ms']:.2f} ms, checkpoints of "
                   f"{m['checkpoint_bytes']:.0f} B), concurrent with the workers (medians of {b['wall']['n']} runs)")

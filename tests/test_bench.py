@@ -75,8 +75,9 @@ def test_grid_breakdown_on_a_real_store(tmp_path):
     assert b["evaluation"] == pytest.approx(float(df["time_evaluate"].sum()))
     assert b["to_first_dataset"] >= 0 and b["planning"] >= 0 and b["teardown"] >= -0.01
     assert b["checkpoint_bytes"] > 0 and b["store_write_ms"] > 0
+    assert b["checkpoints"] > 0
     parts = ("to_first_dataset", "planning", "worker_startup_max", "compute_per_worker", "evaluation_per_worker",
-             "teardown", "other")
+             "checkpoints_per_worker", "teardown", "other")
     assert sum(b[k] for k in parts) == pytest.approx(wall)
 
 
