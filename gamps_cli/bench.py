@@ -743,6 +743,10 @@ def print_details(results: dict[str, Any]) -> None:
                 ph = it[f"{who}_ms"]
                 print(f"{it['env']} iteration phases, {who} (median ms): "
                       + ", ".join(f"{k} {v['median']:.2f}" for k, v in ph.items() if k != "total"))
+            o, r = it["ours_ms"], it["reference_ms"]
+            print("  ours / reference by phase (medians): " + ", ".join(
+                f"{k} {o[k]['median'] / r[k]['median']:.2f}" for k in o if k in r and k not in ("total", "cpu")
+                and r[k]["median"] > 0))
             print(f"  ratio ours / reference per iteration: median {it['ratio']['median']:.3f} "
                   f"(IQR {it['ratio']['q1']:.3f}-{it['ratio']['q3']:.3f}), of the CPU times "
                   f"{it['cpu_ratio']['median']:.3f} (IQR {it['cpu_ratio']['q1']:.3f}-{it['cpu_ratio']['q3']:.3f}); "
