@@ -374,6 +374,7 @@ def grid_breakdown(home: str, t_launch: float, wall: float, workers: int) -> dic
     out["other"] = (wall - out["to_first_dataset"] - out["planning"] - out["worker_startup_max"]
                     - out["compute_per_worker"] - out["evaluation_per_worker"] - out["checkpoints_per_worker"]
                     - out["teardown"])
+    out["parallel_efficiency"] = (compute + evaluation) / workers / wall
     return out
 
 
@@ -764,7 +765,8 @@ def print_details(results: dict[str, Any]) -> None:
                   f"+ teardown {m['teardown']:.2f} "
                   f"+ other {m['other']:.1f}; the parent's store writes {m['store_writes']:.1f} s "
                   f"({m['iteration_rows']:.0f} rows x {m['store_write_ms']:.2f} ms, checkpoints of "
-                  f"{m['checkpoint_bytes']:.0f} B), concurrent with the workers (medians of {b['wall']['n']} runs)")
+                  f"{m['checkpoint_bytes']:.0f} B), concurrent with the workers; the phase times are "
+                  f"{100 * m['parallel_efficiency']:.0f} % of workers x wall (medians of {b['wall']['n']} runs)")
     sw = results.get("swimmer")
     if sw:
         for k, r in enumerate(sw["iterations"]):
