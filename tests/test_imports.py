@@ -1,16 +1,24 @@
-"""The import graph of the command line: `gamps --help`, every `gamps COMMAND --help`
-and `gamps ls` load none of the heavy libraries (issue 11: help under 0.3 s, ls under
-0.8 s); a computing command still runs torch with one thread."""
+"""The import graph of the command line (issue 11), checked on the modules a real
+command has loaded when it exits, not on timings: `gamps --help`, every `gamps COMMAND
+--help` and `gamps ls runs` load none of the heavy libraries; `ls experiments` and the
+reports that only read the store (`report table1/summary/curves`, `show`, `export`,
+`check`) load no torch (pandas where they tabulate, matplotlib where they draw); a
+training run and a collection load no torch._dynamo, sympy or matplotlib, and run torch
+with one thread. The light registries (static names, the domains' static facts) are
+checked equal to the real ones here too."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+import textwrap
 
 import pytest
 
 HEAVY = ("torch", "scipy", "pandas", "matplotlib", "pyarrow")
+COMPILER = ("torch._dynamo", "sympy", "matplotlib")
+"""What a computing command must not load: torch.optim's compiler stack (1.5-3 s) and plotting."""
 
 COMMANDS = ["collect", "fit-model", "evaluate-gradient", "train", "ls", "show", "export", "check", "report",
             "report table1", "report curves", "report summary", "report weights", "report html"]
@@ -39,8 +47,14 @@ def probe(args: list[str], tmp_path, env_extra: dict | None = None) -> tuple[int
     return p.returncode, json.loads(line[len("MODULES "):]), p.stdout + p.stderr
 
 
-def heavy_in(modules: list[str]) -> list[str]:
-    return sorted({m.split(".")[0] for m in modules} & set(HEAVY))
+def heavy_in(modules: list[str], heavy=HEAVY) -> list[str]:
+    return sorted({m.split(".")[0] for m in modules} & set(heavy))
+
+
+def loaded(modules: list[str], names) -> list[str]:
+    """Which of ``names`` (modules or packages) are among ``modules``."""
+    have = set(modules)
+    return [n for n in names if n in have]
 
 
 def test_top_level_help_imports_no_heavy_library(tmp_path):
@@ -77,11 +91,54 @@ def test_the_thread_count_follows_GAMPS_TORCH_THREADS(tmp_path):
 
 def test_static_names_equal_the_registries():
     from gamps_cli.domains import domain_names
-    from gamps_cli.names import DOMAIN_NAMES, WEIGHTINGS
+    from gamps_cli.gradients import BASELINES as ESTIMATOR_BASELINES
+    from gamps_cli.names import ALGOS, BASELINES, DOMAIN_NAMES, WEIGHTINGS
+    from gamps_cli.train import ALGOS as TRAIN_ALGOS
     from gamps_cli.weighting import WEIGHTINGS as REGISTERED
 
     assert DOMAIN_NAMES == tuple(domain_names())
     assert WEIGHTINGS == REGISTERED
+    assert BASELINES == ESTIMATOR_BASELINES
+    assert ALGOS == TRAIN_ALGOS
+
+
+@pytest.mark.parametrize("name", ["gridworld", "gridworld-v0", "minigolf", "swimmer"])
+def test_static_domain_facts_equal_the_domains(name):
+    """domain_info (no imports) says what the domain object built by get_domain says."""
+    from gamps_cli.domains import domain_info, get_domain
+
+    info, domain = domain_info(name), get_domain(name)
+    for field in ("name", "env_id", "gamma", "horizon", "discrete", "default_n", "policy_lr"):
+        assert getattr(info, field) == getattr(domain, field), field
+    assert tuple(info.policy_betas) == tuple(domain.policy_betas)
+    assert info.train_defaults() == domain.train_defaults()
+    assert domain_info(domain.env_id) is info and get_domain(domain.env_id) is domain
+
+
+def test_the_registry_imports_a_domain_only_when_asked():
+    code = textwrap.dedent("""
+        import sys
+        import gamps_cli.domains as d
+        from gamps_cli.train import make_config
+        make_config("gamps", "swimmer", 10, 2)
+        assert d.domain_info("gamps/Minigolf-v0").name == "minigolf"
+        print(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "numpy", "gymnasium", "mujoco", "envs")
+                     or m.startswith("gamps_cli.domains.")))
+        d.get_domain("minigolf")
+        print(sorted(m for m in sys.modules if m.startswith("gamps_cli.domains.")), "mujoco" in sys.modules)
+        from gamps_cli.domains import GridworldEffectModel, MinigolfDomain, data_rng
+        print(MinigolfDomain.__name__, GridworldEffectModel.__module__)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    light, built, names = p.stdout.splitlines()
+    assert light == "['gamps_cli.domains.base']"
+    assert "gamps_cli.domains.minigolf" in built and "gamps_cli.domains.swimmer" not in built and "False" in built
+    assert names == "MinigolfDomain gamps_cli.domains.gridworld"
+    with pytest.raises(AttributeError):
+        import gamps_cli.domains as d
+
+        d.NoSuchDomain  # noqa: B018
 
 
 def test_a_report_that_loads_torch_runs_it_with_one_thread(tmp_path):
@@ -96,4 +153,125 @@ def test_a_report_that_loads_torch_runs_it_with_one_thread(tmp_path):
     if "torch" in got["modules"]:
         assert got["threads"] == 1
     code, got, text = probe(["report", "curves", "--out", str(tmp_path / "figs")], tmp_path)  # no runs: an error
-    assert code == 2 and "torch" in got["modules"] and got["threads"] == 1, text  # loaded for the env lookup
+    assert code == 2 and "no finished runs" in text and "torch" not in got["modules"], text[-2000:]
+
+
+def test_the_pyarrow_table_of_a_batch_equals_its_frame():
+    """TrajectoryBatch.to_table / from_table (pyarrow alone) give the table and the batch
+    that to_frame / from_frame (pandas) give, and the same checks refuse a bad table."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    import torch
+
+    from gamps_cli.data import TrajectoryBatch
+    from gamps_cli.domains import data_rng, get_domain
+    from gamps_cli.errors import CorruptArtifactError
+    from gamps_cli.validate import env_bounds
+
+    for env in ("gridworld", "minigolf"):
+        d = get_domain(env)
+        batch = d.collect(d.behaviour_policy(0), 15, data_rng(0, "train"))
+        table = batch.to_table()
+        assert table.equals(pa.Table.from_pandas(batch.to_frame(), preserve_index=False).replace_schema_metadata(None))
+        buf = pa.BufferOutputStream()
+        pq.write_table(table, buf)
+        back = TrajectoryBatch.from_table(pq.read_table(pa.BufferReader(buf.getvalue())), bounds=env_bounds(env))
+        via_pandas = TrajectoryBatch.from_frame(batch.to_frame(), bounds=env_bounds(env))
+        assert torch.equal(back.mask_NT, via_pandas.mask_NT) and torch.equal(back.lengths_N, batch.lengths_N)
+        for f in ("obs_NT", "act_NT", "rew_NT", "next_obs_NT", "terminated_NT", "truncated_NT", "logp_b_NT"):
+            a, b, c = getattr(back, f), getattr(via_pandas, f), getattr(batch, f)
+            assert a.dtype == b.dtype == c.dtype and torch.equal(a, b), (env, f)
+            assert torch.equal(back.valid(a), batch.valid(c)), (env, f)
+        with pytest.raises(CorruptArtifactError, match="duplicate or missing"):
+            TrajectoryBatch.from_table(pa.concat_tables([table, table]))
+        with pytest.raises(CorruptArtifactError, match="lacks the columns"):
+            TrajectoryBatch.from_table(table.drop_columns(["reward"]))
+
+
+# ----------------------------------------------------------------------------- a real small store
+TINY = """
+default = "tiny-table1"
+
+[tiny-table1]
+env = "gridworld"
+runs = 2
+n_trajectories = 20
+n_validation = 20
+policy_seed = 0
+q = 2.0
+weightings = ["ml", "gamps"]
+model_fit = "adam"
+model_steps = 20
+model_lr = 0.01
+
+[tiny-train]
+env = "gridworld"
+runs = 1
+n_trajectories = 20
+policy_seed = 0
+iterations = 2
+algos = ["gamps", "reinforce"]
+"""
+
+TINY_CHECK = """
+title = "tiny"
+[[expect]]
+id = "ml-accuracy"
+what = "ml accuracy is a probability"
+kind = "value"
+source = "evaluations"
+experiment = "tiny-table1"
+where = { weighting = "ml" }
+metric = "accuracy"
+expected = 0.5
+tolerance = 0.5
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    """A store made by the real stages (collect, fit-model, evaluate-gradient, train),
+    each run in process; their loaded modules are kept for the tests below."""
+    root = tmp_path_factory.mktemp("tiny")
+    (root / "experiments.toml").write_text(TINY)
+    (root / "check.toml").write_text(TINY_CHECK)
+    env = {"GAMPS_EXPERIMENTS": str(root / "experiments.toml")}
+    stages = {}
+    for name, args in (("collect", ["collect", "--experiment", "tiny-table1"]),
+                       ("fit-model", ["fit-model", "--experiment", "tiny-table1"]),
+                       ("evaluate-gradient", ["evaluate-gradient", "--experiment", "tiny-table1"]),
+                       ("train", ["train", "--experiment", "tiny-train"])):
+        code, got, text = probe(args, root, env)
+        assert code == 0, text
+        stages[name] = got
+    return root, env, stages
+
+
+@pytest.mark.parametrize("stage", ["collect", "fit-model", "evaluate-gradient", "train"])
+def test_computing_commands_load_no_compiler_stack(stage, tiny_store):
+    """A gridworld collection, model fit, evaluation and a two-iteration training load
+    torch (with one thread) but not torch._dynamo, sympy or matplotlib."""
+    got = tiny_store[2][stage]
+    assert "torch" in got["modules"] and got["threads"] == 1
+    assert loaded(got["modules"], COMPILER) == [], stage
+
+
+READERS = {  # command -> what it may load of HEAVY
+    ("ls", "runs"): (),
+    ("ls", "experiments"): ("pandas", "pyarrow"),
+    ("report", "table1", "--experiment", "tiny-table1", "--format", "markdown"): ("pandas", "pyarrow"),
+    ("report", "summary", "--bootstrap", "50"): ("pandas", "pyarrow", "scipy"),
+    ("report", "curves", "--out", "figs"): ("pandas", "pyarrow", "matplotlib", "scipy"),
+    ("show", "1", "--kind", "run"): ("pandas", "pyarrow"),
+    ("export", "--out", "runs.csv"): ("pandas", "pyarrow"),
+    ("check", "check.toml"): ("pandas", "pyarrow", "scipy"),
+}
+
+
+@pytest.mark.parametrize("args", list(READERS), ids=[" ".join(a) for a in READERS])
+def test_commands_that_read_the_store_load_no_torch(args, tiny_store):
+    root, env, _ = tiny_store
+    code, got, text = probe(list(args), root, env)
+    assert code == 0, text
+    assert heavy_in(got["modules"]) == sorted(set(heavy_in(got["modules"])) & set(READERS[args])), text[-2000:]
+    assert "torch" not in heavy_in(got["modules"])
