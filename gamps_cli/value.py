@@ -13,8 +13,9 @@ DTYPE = torch.float64
 
 
 def policy_transition(P_SAS: torch.Tensor, pi_SA: torch.Tensor) -> torch.Tensor:
-    """``P_pi[s, s'] = sum_a pi(a|s) P[s, a, s']``."""
-    return torch.einsum("sa,sat->st", pi_SA, P_SAS)
+    """``P_pi[s, s'] = sum_a pi(a|s) P[s, a, s']`` (a batched product: the same numbers as
+    ``einsum("sa,sat->st")``, without its parsing overhead)."""
+    return torch.bmm(pi_SA.unsqueeze(1), P_SAS).squeeze(1)
 
 
 def evaluate_policy(
@@ -28,7 +29,7 @@ def evaluate_policy(
     r_pi = (pi_SA * R_SA).sum(-1)
     A = torch.eye(n, dtype=P_SAS.dtype) - gamma * policy_transition(P_SAS, pi_SA)
     V = torch.linalg.solve(A, r_pi)
-    Q = R_SA + gamma * torch.einsum("sat,t->sa", P_SAS, V)
+    Q = R_SA + gamma * (P_SAS @ V)
     return Q, V
 
 

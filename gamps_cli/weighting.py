@@ -17,7 +17,7 @@ import torch
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import InvalidValueError
 from gamps_cli.gradients import ess, per_decision_weights, trajectory_weights
-from gamps_cli.policies import Policy
+from gamps_cli.policies import Policy, TabularSoftmaxPolicy
 
 WEIGHTINGS = ("ml", "gamps")
 
@@ -82,7 +82,14 @@ def gradient_aware_weights(
     ``rho_NT``: the per-decision importance weights when the caller has them already.
     """
     mask = batch.mask_NT
-    norms = policy.score_norm(batch.obs_NT, batch.act_NT, q)
+    if isinstance(policy, TabularSoftmaxPolicy):
+        # The norm depends on (s, a) only: a table of S x A norms read at the data's pairs
+        # (the same numbers as the per-sample call, at a fraction of its cost).
+        S, A = policy.n_states, policy.n_actions
+        table = policy.score_norm(torch.arange(S).repeat_interleave(A), torch.arange(A).repeat(S), q).reshape(S, A)
+        norms = table[batch.obs_NT, batch.act_NT]
+    else:
+        norms = policy.score_norm(batch.obs_NT, batch.act_NT, q)
     norms = torch.where(mask, norms, torch.zeros_like(norms))
     disc = gamma ** torch.arange(batch.horizon, dtype=torch.float64)
     rho = importance_weights(policy, batch) if rho_NT is None else rho_NT

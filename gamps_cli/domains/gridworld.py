@@ -3,6 +3,7 @@ exact DP, and its model class (the effect model with its Adam and exact fits).""
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -34,6 +35,9 @@ class GridworldDomain(Domain):
         self.layout, self.name = layout, name
         self.env_id = layout.env_id
         self.horizon = layout.horizon
+        self._true_P: torch.Tensor | None = None
+        self._rewards = torch.as_tensor(gw.REWARD)
+        self._initial = torch.as_tensor(gw.INITIAL_DIST)
 
     def train_defaults(self) -> dict:
         """v1 fits its model as the paper did (Adam, lr 0.01, 500 steps from W = 0); v0
@@ -130,15 +134,17 @@ class GridworldDomain(Domain):
         return float(expected_return(self.true_transitions(), self.rewards(), policy.probs(),
                                      self.initial_distribution(), self.gamma))
 
-    # Exact quantities (tabular only).
+    # Exact quantities (tabular only), built once per domain (every iteration reads them).
     def true_transitions(self) -> torch.Tensor:
-        return self.layout.transition_tensor()
+        if self._true_P is None:
+            self._true_P = self.layout.transition_tensor()
+        return self._true_P
 
     def rewards(self) -> torch.Tensor:
-        return torch.as_tensor(gw.REWARD)
+        return self._rewards
 
     def initial_distribution(self) -> torch.Tensor:
-        return torch.as_tensor(gw.INITIAL_DIST)
+        return self._initial
 
 
 class GridworldEffectModel(TransitionModel):
@@ -172,6 +178,7 @@ class GridworldEffectModel(TransitionModel):
             raise ValueError(f"unknown model fit {fit!r}: use one of {', '.join(self.FITS)}")
         self.W = torch.zeros(gw.N_ACTIONS, gw.N_EFFECTS, dtype=DTYPE) if W is None else torch.as_tensor(W, dtype=DTYPE)
         self.layout, self.fit_method, self.steps, self.lr = layout, fit, int(steps), float(lr)
+        self._keys: tuple[TrajectoryBatch, np.ndarray] | None = None
 
     def effect_probs(self) -> torch.Tensor:
         """``p_hat(m | a)``, ``[A, M]``."""
@@ -193,21 +200,31 @@ class GridworldEffectModel(TransitionModel):
         move = torch.as_tensor(self.layout.MOVE)
         return move[obs.long()] == next_obs.long()[..., None]
 
-    def pooled(self, batch: TrajectoryBatch, weights_NT: torch.Tensor):
-        """``(w_G, a_G, C_GM)``: the transitions' weights summed per (action, consistent-effect
-        pattern) group (4 x 2^5 groups at most), each group's action and pattern."""
+    def group_keys(self, batch: TrajectoryBatch) -> np.ndarray:
+        """``action * 32 + code`` of each real transition (in the mask's order), ``code`` the
+        bit pattern of its consistent effects. Cached for the last batch seen: a run fits
+        the same (immutable) batch every iteration, only the weights change."""
+        cached = self._keys
+        if cached is not None and cached[0] is batch:
+            return cached[1]
         m = batch.mask_NT
-        act = batch.act_NT[m].long()
-        cons = self.consistent_effects(batch.obs_NT[m], batch.next_obs_NT[m])
+        s, a, s2 = batch.obs_NT[m].numpy(), batch.act_NT[m].numpy(), batch.next_obs_NT[m].numpy()
+        cons = self.layout.MOVE[s] == s2[:, None]  # [B, M]
         if not bool(cons.any(-1).all()):
             raise ValueError(f"a transition is not explained by any movement effect: not {self.layout.env_id} data")
-        w = weights_NT[m].to(DTYPE)
-        code = (cons.long() * (2 ** torch.arange(gw.N_EFFECTS))).sum(-1)
-        key = act * 32 + code
-        pooled = torch.zeros(gw.N_ACTIONS * 32, dtype=DTYPE).index_add_(0, key, w)
-        keys = torch.nonzero(pooled > 0).squeeze(1)
-        gc = ((keys % 32)[:, None] // (2 ** torch.arange(gw.N_EFFECTS))) % 2 == 1  # [G, M]
-        return pooled[keys], keys // 32, gc
+        key = a.astype(np.int64) * 32 + cons.astype(np.int64) @ (1 << np.arange(gw.N_EFFECTS))
+        self._keys = (batch, key)
+        return key
+
+    def pooled(self, batch: TrajectoryBatch, weights_NT: torch.Tensor):
+        """``(w_G, a_G, C_GM)``: the transitions' weights summed per (action, consistent-effect
+        pattern) group (4 x 2^5 groups at most; in transition order, as ``index_add_``
+        would), each group's action and pattern."""
+        w = weights_NT[batch.mask_NT].to(DTYPE).numpy()
+        pooled = np.bincount(self.group_keys(batch), weights=w, minlength=gw.N_ACTIONS * 32)
+        keys = np.flatnonzero(pooled > 0)
+        gc = ((keys % 32)[:, None] >> np.arange(gw.N_EFFECTS)) & 1 == 1  # [G, M]
+        return torch.from_numpy(pooled[keys]), torch.from_numpy(keys // 32), torch.from_numpy(gc)
 
     def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
         gw_, ga, gc = self.pooled(batch, weights_NT)
@@ -251,6 +268,7 @@ def effect_nll_grad(W: np.ndarray, w: np.ndarray, onehot_GA: np.ndarray, C: np.n
     return p * ((onehot_GA.T @ w)[:, None] - acc)
 
 
+@functools.lru_cache(maxsize=16)
 def adam_logit_bound(steps: int, lr: float, betas: tuple[float, float]) -> float:
     """An upper bound on ``max |W|`` after ``steps`` Adam steps from ``W = 0``, whatever the
     gradients: with ``m_t = (1 - b1) sum_k b1^(t-k) g_k`` and
@@ -295,7 +313,7 @@ def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, 
     C = np.asarray(C, dtype=np.float64)
     w = np.asarray(w, dtype=np.float64)
     onehot = np.eye(A)[a]
-    if adam_logit_bound(steps, lr, betas) > 300.0:
+    if adam_logit_bound(int(steps), float(lr), tuple(betas)) > 300.0:
         return _adam_effect_fit_stable(w, onehot, C, steps=steps, lr=lr, betas=betas, eps=eps)
     C_big = np.zeros((G, AM))
     C_big[np.arange(G)[:, None], a[:, None] * M + np.arange(M)] = C
