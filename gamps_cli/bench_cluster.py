@@ -1,0 +1,74 @@
+"""`make bench`: the overhead of the Dask executor against the local one.
+
+The ``figure2`` grid (4 algorithms x N in {10, 50, 100, 1000} x 20 seeds, 30
+iterations; quick: 2 seeds) runs through the local executor with 2 worker processes and
+through a LocalCluster of 2 worker processes started for it, in one bench run, each on
+a store of its own whose datasets are made beforehand (not timed). The time is that of
+:func:`gamps_cli.runner.execute`, the cluster's start and close included (as the local
+executor's worker start is); the results must be equal bit for bit. Target: the Dask
+path at most 15% slower (issue 12).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+TARGET_OVERHEAD = 0.15
+WORKERS = 2
+
+
+def _sweep(home: Path, specs, **kw) -> tuple[float, object]:
+    from gamps_cli.runner import execute, plan
+    from gamps_cli.store import Store
+
+    store = Store(f"sqlite:///{home / 'gamps.db'}", home)
+    jobs, _ = plan(store, specs)  # makes the datasets: not timed
+    t = time.perf_counter()
+    outcomes = execute(store, jobs, workers=WORKERS, **kw)
+    wall = time.perf_counter() - t
+    bad = [(o.run_id, o.status, o.reason) for o in outcomes if o.status != "finished"]
+    if bad:
+        raise RuntimeError(f"bench runs did not finish: {bad[:3]}")
+    return wall, store
+
+
+def _results(store):
+    df = store.iterations_frame()
+    cols = ["run_id", "k", "return", "grad_norm", "ess", "fit_loss"]
+    return df[cols].sort_values(["run_id", "k"]).reset_index(drop=True), {r.id: r.checkpoint for r in store.runs()}
+
+
+def bench_dask_overhead(quick: bool = False) -> dict:
+    """Wall times of the figure2 grid on the local executor (2 workers) and on a
+    LocalCluster of 2 workers, the overhead ratio ``dask / local - 1``, and whether the
+    results are identical."""
+    import torch
+
+    from gamps_cli.cli.train import experiment_specs
+    from gamps_cli.config import get_experiment
+
+    torch.set_num_threads(1)
+    exp = get_experiment("figure2", None)
+    seeds = 2 if quick else exp.runs
+    specs = experiment_specs(exp, seeds=seeds, workers=WORKERS)
+    with tempfile.TemporaryDirectory(prefix="gamps-bench-dask-") as tmp:
+        local_s, local = _sweep(Path(tmp) / "local", specs)
+        dask_s, dask = _sweep(Path(tmp) / "dask", specs, executor="dask")
+        (fa, ca), (fb, cb) = _results(local), _results(dask)
+        identical = fa.equals(fb) and ca == cb
+        local.engine.dispose()
+        dask.engine.dispose()
+    overhead = dask_s / local_s - 1.0
+    return {"experiment": "figure2", "runs": len(specs), "seeds": seeds, "workers": WORKERS,
+            "iterations": int(len(fa)), "local_s": round(local_s, 3), "dask_s": round(dask_s, 3),
+            "overhead": round(overhead, 4), "target_overhead": TARGET_OVERHEAD,
+            "meets_target": overhead <= TARGET_OVERHEAD, "identical": bool(identical)}
+
+
+if __name__ == "__main__":  # python -m gamps_cli.bench_cluster [--quick]
+    import json
+    import sys
+
+    print(json.dumps(bench_dask_overhead(quick="--quick" in sys.argv), indent=2))
