@@ -11,6 +11,7 @@ table lock) is also held by hand to check the retries with backoff."""
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import sqlite3
 import threading
 import time
@@ -221,9 +222,11 @@ def test_insert_or_get_of_one_identity_at_once_makes_one_row(tmp_path, db_url, w
         assert [p.name for p in (at.home / "datasets").iterdir()] == [Path(row.path).name]  # no stray or temporary file
 
 
-def _take_over(at: Where, out: Path, i: int) -> None:
+def _take_over(at: Where, out: Path, i: int, read_all) -> None:
     store = open_store(at)
     (run,) = store.runs()
+    assert store.lease_holder(run) is None  # as the runner checks before taking a run over
+    read_all.wait(60)  # every process has read the run as interrupted before any takes it over
     won = store.take_over_run(run)
     if won:  # the winner writes an iteration: it holds the lease
         store.record_iteration(run.id, k=0, ret=float(i), grad_norm=None, ess=None, fit_loss=None, times={},
@@ -232,15 +235,16 @@ def _take_over(at: Where, out: Path, i: int) -> None:
 
 
 def test_one_of_many_processes_taking_over_a_run_gets_it(tmp_path, db_url):
-    """An interrupted run, six processes taking it over at one instant (a compare-and-set
-    update): one holds it and writes its iteration; the others' writes are refused and
+    """An interrupted run, read by six processes, which then take it over at one instant
+    (a compare-and-set update of what each read): one holds it and writes its iteration; the others' writes are refused and
     leave nothing; the run's lease and row are the winner's."""
     at = Where(tmp_path / "home", db_url)
     store = open_store(at)
     run = store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={}, config_hash="h",
                         experiment=None)
     assert store.end_run(run.id, "interrupted", "test")
-    run_at_once([lambda i=i: _take_over(at, tmp_path, i) for i in range(6)])
+    read_all = mp.get_context("fork").Barrier(6)
+    run_at_once([lambda i=i: _take_over(at, tmp_path, i, read_all) for i in range(6)])
     won = [i for i in range(6) if json.loads((tmp_path / f"take-{i}.json").read_text())["won"]]
     assert len(won) == 1, won
     row = store.get_run(run.id)
