@@ -163,12 +163,12 @@ def ess(rho_N: torch.Tensor) -> torch.Tensor:
     nonzero weight; defined as 0 when every weight is 0 (no effective sample).
     """
     rho = torch.as_tensor(rho_N).to(DTYPE).reshape(-1)
-    scale = rho.abs().amax() if rho.numel() else torch.zeros((), dtype=DTYPE)
-    safe = torch.where(scale > 0, scale, torch.ones_like(scale))
-    r = rho / safe
-    den = (r**2).sum()
-    return torch.where(den > 0, r.sum() ** 2 / torch.where(den > 0, den, torch.ones_like(den)),
-                       torch.zeros_like(den))
+    if rho.numel() == 0:
+        return torch.zeros((), dtype=DTYPE)
+    scale = float(rho.abs().amax())
+    r = rho / scale if scale > 0 else rho  # (a NaN scale: not > 0, and then den is NaN: 0)
+    den = float((r * r).sum())
+    return torch.tensor(float(r.sum()) ** 2 / den if den > 0 else 0.0, dtype=DTYPE)
 
 
 # --------------------------------------------------------------------------- MVG

@@ -98,10 +98,10 @@ def rollout_q(policy, model, obs_B: torch.Tensor, act_B: torch.Tensor, *, rollou
     for h in range(horizon):
         x_next = model.sample_next(x, a, noise["model"][h])  # [B, M] (scalar state)
         r, term = reward_fn(x[..., 0], x_next)
-        ret = ret + torch.where(alive, disc * r, torch.zeros_like(r))
-        alive = alive & ~term
-        disc *= gamma
-        x = x_next[..., None]
+        ret += torch.where(alive, disc * r, 0.0)
         if h + 1 < horizon:
+            alive &= ~term
+            disc *= gamma
+            x = x_next[..., None]
             a = policy.sample_with(x, noise["policy"][h])
     return ret.mean(-1)

@@ -127,9 +127,10 @@ class MinigolfDomain(Domain):
             a = policy.sample_with(x[:, None], z[t])[:, 0]
             x2 = mg.next_state(x, a, eps[t])
             r, done = mg.reward_and_termination(x, x2)
-            ret = ret + torch.where(alive, disc * r, torch.zeros_like(r))
-            alive = alive & ~done
-            x = torch.where(done, x, x2)
+            ret += torch.where(alive, disc * r, 0.0)
+            alive &= ~done
+            if t + 1 < H:
+                x = torch.where(done, x, x2)
             disc *= self.gamma
         return float(ret.mean())
 
@@ -168,10 +169,13 @@ class RectifiedLinearGaussianModel(TransitionModel):
         return torch.cat([x, a, torch.ones_like(x)], dim=-1)
 
     def params(self, obs: torch.Tensor, act: torch.Tensor, V_mu=None, V_logsig=None) -> tuple[torch.Tensor, torch.Tensor]:
-        z = self.inputs(obs, act)
+        """``(mu, log sigma)`` at ``[x, a, 1]``, written out (``x V_0 + a V_1 + V_2``: the
+        numbers of ``(inputs(obs, act) * V).sum(-1)``, without building the inputs; the
+        rollouts call it every step)."""
+        x, a = obs.to(DTYPE)[..., 0], act.to(DTYPE)[..., 0]
         V_mu = self.V_mu if V_mu is None else V_mu
         V_logsig = self.V_logsig if V_logsig is None else V_logsig
-        return (z * V_mu).sum(-1), (z * V_logsig).sum(-1)
+        return x * V_mu[0] + a * V_mu[1] + V_mu[2], x * V_logsig[0] + a * V_logsig[1] + V_logsig[2]
 
     @staticmethod
     def _log_density(d, mu, logsig):
@@ -254,6 +258,10 @@ class _WeightedGaussianNLL:
         self.z0, self.w0 = z[~pos], w[~pos]
         self.z = z
         self.wsum_p = float(self.wp.sum())
+        self.zw_p = self.zp * self.wp[:, None]  # [B, 3]: w z
+        self.zzw_p = (self.zw_p[:, :, None] * self.zp[:, None, :]).reshape(-1, 9)  # [B, 9]: w z z^T
+        self.zw_0 = self.z0 * self.w0[:, None]
+        self.zzw_0 = (self.zw_0[:, :, None] * self.z0[:, None, :]).reshape(-1, 9)
 
     def _mass(self, mu0, s0):
         """``-log Phi(t)`` and ``lam(t)`` of the zero-travel transitions (torch's log_ndtr: numpy has none)."""
@@ -277,7 +285,9 @@ class _WeightedGaussianNLL:
         return f
 
     def derivatives(self, V: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """``(f, gradient [6], Hessian [6, 6])``."""
+        """``(f, gradient [6], Hessian [6, 6])``: per-transition coefficients in ``(mu, s)``,
+        then one product with ``w z`` (gradient) and one with ``w z z^T`` (the three
+        Hessian blocks)."""
         zp, wp = self.zp, self.wp
         s = zp @ V[3:]
         r = self.dp - zp @ V[:3]
@@ -285,25 +295,21 @@ class _WeightedGaussianNLL:
         rq = r * q
         r2q = r * rq
         f = float(wp @ (0.5 * r2q + s)) + 0.5 * LOG_2PI * self.wsum_p
-        g = np.concatenate([zp.T @ (wp * -rq), zp.T @ (wp * (1.0 - r2q))])
-        H = np.empty((6, 6))
-        zw = zp * wp[:, None]
-        H[:3, :3] = (zw * q[:, None]).T @ zp
-        H[:3, 3:] = (zw * (2.0 * rq)[:, None]).T @ zp
-        H[3:, 3:] = (zw * (2.0 * r2q)[:, None]).T @ zp
+        g = (np.stack([-rq, 1.0 - r2q]) @ self.zw_p).reshape(6)
+        blocks = np.stack([q, 2.0 * rq, 2.0 * r2q]) @ self.zzw_p  # [3, 9]: (mu, mu), (mu, s), (s, s)
         if self.w0.size:
-            z0, w0 = self.z0, self.w0
-            s0 = z0 @ V[3:]
-            t, log_cdf, lam = self._mass(z0 @ V[:3], s0)
+            s0 = self.z0 @ V[3:]
+            t, log_cdf, lam = self._mass(self.z0 @ V[:3], s0)
             e = np.exp(-s0)
-            f -= float(w0 @ log_cdf)
-            g += np.concatenate([z0.T @ (w0 * lam * e), z0.T @ (w0 * lam * t)])
+            f -= float(self.w0 @ log_cdf)
+            g += (np.stack([lam * e, lam * t]) @ self.zw_0).reshape(6)
             c = lam * (t + lam)
-            zw0 = z0 * w0[:, None]
-            H[:3, :3] += (zw0 * (c * e * e)[:, None]).T @ z0
-            H[:3, 3:] += (zw0 * (c * e * t - lam * e)[:, None]).T @ z0
-            H[3:, 3:] += (zw0 * (c * t * t - lam * t)[:, None]).T @ z0
+            blocks += np.stack([c * e * e, c * e * t - lam * e, c * t * t - lam * t]) @ self.zzw_0
+        H = np.empty((6, 6))
+        H[:3, :3] = blocks[0].reshape(3, 3)
+        H[:3, 3:] = blocks[1].reshape(3, 3)
         H[3:, :3] = H[:3, 3:].T
+        H[3:, 3:] = blocks[2].reshape(3, 3)
         return f, g, H
 
 
