@@ -646,10 +646,10 @@ def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
             add(key, label, "s", gr["wall_s"], TARGETS[target], 1e3 * gr["wall_s"]["median"] / r if r else None,
                 f"ref. iterations ({env})")
     for name, d in results.get("other_benches", {}).items():
-        for path, st in _stats_in(d):
+        for path, st, target in _figures_in(d):
             unit = next((u for suffix, u in (("_per_s", "/s"), ("_ms", "ms"), ("_s", "s"), ("_ratio", "x")) if
                          path.endswith(suffix)), "")
-            add(f"{name}:{path}", f"{name}: {path}", unit, st, None, None, "")
+            add(f"{name}:{path}", f"{name}: {path}", unit, st, target, None, "")
     sw = results.get("swimmer")
     if sw:
         add("swimmer_iteration", "one GAMPS iteration, swimmer, N = 100 (a run's first 3; the target is on the slowest)", "s",
@@ -665,13 +665,25 @@ def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def _stats_in(d: Any, prefix: str = "") -> list[tuple[str, dict[str, Any]]]:
-    """The statistics (dicts with a median and a count) inside another module's results."""
+def _figures_in(d: Any, prefix: str = "") -> list[tuple[str, dict[str, Any], float | None]]:
+    """The figures inside another module's results: its statistics (dicts with a median
+    and a count), and its single numbers that are times (``*_s``, ``*_ms``), rates
+    (``*_per_s``) or have a target beside them (``x`` and ``target_x``), as
+    ``(path, statistics, target)``."""
     if not isinstance(d, dict):
         return []
     if "median" in d and "n" in d:
-        return [(prefix, {k: d.get(k, math.nan) for k in ("median", "q1", "q3", "min", "max", "n")})]
-    return [x for k, v in d.items() for x in _stats_in(v, f"{prefix}.{k}" if prefix else str(k))]
+        return [(prefix, {k: d.get(k, math.nan) for k in ("median", "q1", "q3", "min", "max", "n")}, None)]
+    out = []
+    for k, v in d.items():
+        path = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            out += _figures_in(v, path)
+        elif isinstance(v, (int, float)) and not isinstance(v, bool) and not k.startswith("target_") and (
+                k.endswith(("_s", "_ms")) or f"target_{k}" in d):
+            target = d.get(f"target_{k}")
+            out.append((path, stats([v]), float(target) if isinstance(target, (int, float)) else None))
+    return out
 
 
 def _fmt(x: float | None, unit: str) -> str:

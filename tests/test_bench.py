@@ -35,7 +35,10 @@ def test_figures_targets_and_relative_figures():
     mg = {"ours_ms": {"total": _st(8.0)}, "reference_ms": {"total": _st(10.0)}, "ratio": _st(0.8)}
     results = {"startup": {"seconds": su}, "table1_cli": {"total_s": _st(12.0)}, "table1": {"total_s": _st(2.0)},
                "iteration_gridworld": it, "iteration_minigolf": mg, "figure2": {"wall_s": _st(80.0)},
-               "figure3_minigolf": {"wall_s": _st(20.0)}}
+               "figure3_minigolf": {"wall_s": _st(20.0)},
+               "other_benches": {"dask": {"local_s": 10.0, "dask_s": 11.0, "overhead": 0.1, "target_overhead": 0.15,
+                                          "runs": 32, "identical": True},
+                                 "store": {"sqlite": {"rows_per_s": _st(300.0), "durability": "WAL"}}}}
     rows = {r["key"]: r for r in bench.figures(results)}
     assert rows["startup:gamps --help"]["ok"] is True
     assert rows["startup:gamps train --help"]["ok"] is False
@@ -49,6 +52,9 @@ def test_figures_targets_and_relative_figures():
     assert rows["table1_in_process"]["relative"] == pytest.approx(10.0)  # 2 s / 200 ms
     assert rows["figure2"]["ok"] is True and rows["figure2"]["relative"] == pytest.approx(400.0)
     assert rows["figure3_minigolf"]["ok"] is False and rows["figure3_minigolf"]["relative"] == pytest.approx(2000.0)
+    assert rows["dask:overhead"]["ok"] is True and rows["dask:overhead"]["target"] == 0.15
+    assert rows["dask:dask_s"]["median"] == 11.0 and rows["dask:dask_s"]["unit"] == "s" and "dask:runs" not in rows
+    assert rows["store:sqlite.rows_per_s"]["median"] == pytest.approx(300.0) and rows["store:sqlite.rows_per_s"]["unit"] == "/s"
     md = bench.markdown_table(list(rows.values()))
     assert md.count("\n") == len(rows) + 2 and "MISSED" in md and "x numpy reference (CPU time: 0.03 x)" in md
     bench.print_table(list(rows.values()))
