@@ -508,3 +508,26 @@ def test_adam_logit_bound_holds_against_worst_case_gradients():
             opt.step()
         assert abs(float(W)) <= bound
     assert adam_logit_bound(500, 0.01, (0.99, 0.9)) == math.inf  # b1^2 >= b2: no bound, the stable path
+
+
+def test_exact_fit_and_newton_fit_do_not_import_scipy():
+    """The fits run without scipy (the gridworld's exact fit used SLSQP before issue 11):
+    a fresh interpreter fits both models and has not loaded scipy."""
+    import subprocess
+    import sys
+
+    code = """
+import sys, torch
+torch.set_num_threads(1)
+from gamps_cli.domains import data_rng, get_domain
+from gamps_cli.weighting import transition_weights
+for name in ("gridworld-v0", "minigolf"):
+    D = get_domain(name)
+    pb = D.behaviour_policy(0)
+    b = D.collect(pb, 30, data_rng(0, "train"))
+    assert D.make_model().fit(b, transition_weights("gamps", pb, b, D.gamma)).converged
+print(sorted(k for k in sys.modules if k.split(".")[0] == "scipy"))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    assert out.stdout.strip().splitlines()[-1] == "[]"
