@@ -10,14 +10,15 @@ import os
 import sys
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
 from gamps_cli.errors import GampsError
+
+if TYPE_CHECKING:  # imported where used: `gamps --help` needs neither
+    from rich.progress import Progress
 
 # Off a terminal (pipes, files, CI logs) rich would cut tables to 80 columns.
 out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 200)
@@ -183,6 +184,8 @@ def _location(args, kwargs) -> tuple[str, str]:
 
 def progress(description: str, total: int) -> Progress:
     """A rich progress bar on stderr (hidden when stderr is not a terminal)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                  console=err, transient=False, disable=not sys.stderr.isatty())
     p.add_task(description, total=total)
@@ -202,6 +205,8 @@ def emit_rows(rows: list[dict[str, Any]], fmt: Format, title: str | None = None,
         for r in rows:
             w.writerow(r)
     else:
+        from rich.table import Table
+
         t = Table(title=title)
         for c in cols:
             t.add_column(c)
