@@ -148,10 +148,12 @@ class RectifiedLinearGaussianModel(TransitionModel):
 
     Where the weighted likelihood is unbounded (all the mass on at most three transitions,
     or on transitions an affine mean fits exactly: ``sigma -> 0`` there sends it to
-    infinity), the fit stops where ``log sigma`` reaches ``LOG_SIGMA_MIN`` (-100) at a
-    weighted transition -- ``log sigma`` is kept in ``[LOG_SIGMA_MIN, LOG_SIGMA_MAX]`` at
-    every transition of positive weight -- and reports ``converged = False``: finite
-    parameters and loss, never NaN.
+    infinity) or nearly so (the rest of the mass at 1e-30), no argmax exists: the descent
+    runs until its ``max_iter`` (100) iterations or until ``log sigma`` would leave
+    ``[LOG_SIGMA_MIN, LOG_SIGMA_MAX] = [-100, 20]`` at a transition of positive weight (it
+    never does), and reports ``converged = False`` with finite parameters and loss (far
+    below any bounded fit's), never NaN. The Adam + L-BFGS fit it replaced stopped
+    wherever L-BFGS's 200 iterations left it (tests/test_fits.py compares both).
     """
 
     kind = "rectified-linear-gaussian"
