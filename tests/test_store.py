@@ -519,3 +519,20 @@ def test_schema_1_store_is_migrated_in_place(tmp_path, db_url):
 
     assert store.add_run(algo="ml", env_id=GRID.env_id, dataset_id=None, seed=1, config={}, config_hash="h",
                          experiment=None).host == platform.node()
+
+
+def test_an_iteration_recorded_again_replaces_its_row(tmp_path, db_url):
+    """record_iteration of a k the run has (a resumed run redoing its last iteration):
+    one row, with the new values (and JSON with NaN / inf kept, as SQLite keeps them)."""
+    store = make_store(tmp_path, db_url)
+    run = store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={}, config_hash="h", experiment=None)
+    store.record_iteration(run.id, k=0, ret=-1.0, grad_norm=1.0, ess=2.0, fit_loss=None, times={"fit": 0.5},
+                           iterations_done=1, checkpoint=b"a", metrics={"bound": float("inf")})
+    store.record_iteration(run.id, k=0, ret=-0.5, grad_norm=None, ess=3.0, fit_loss=0.25, times={"fit": 0.75},
+                           iterations_done=1, checkpoint=b"b", metrics={"bound": float("nan")})
+    frame = make_store(tmp_path, db_url).iterations_frame([run.id])
+    assert len(frame) == 1
+    row = frame.iloc[0]
+    assert (row["k"], row["return"], row["ess"], row["fit_loss"], row["time_fit"]) == (0, -0.5, 3.0, 0.25, 0.75)
+    assert pd.isna(row["grad_norm"]) and np.isnan(row["bound"])
+    assert store.get_run(run.id).checkpoint == b"b"

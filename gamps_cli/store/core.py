@@ -729,8 +729,9 @@ class Store:
                 iterations_done=iterations_done, checkpoint=checkpoint, status="running", heartbeat_at=utcnow()))
             if done.rowcount != 1:
                 raise _NotHeld  # nothing written
-            s.merge(IterationRow(run_id=run_id, k=k, ret=ret, grad_norm=grad_norm, ess=ess, fit_loss=fit_loss, times=times,
-                                 metrics=metrics or {}))
+            s.execute(dialects.upsert(s.get_bind(), IterationRow.__table__, ["run_id", "k"],
+                                      {"run_id": run_id, "k": k, "ret": ret, "grad_norm": grad_norm, "ess": ess,
+                                       "fit_loss": fit_loss, "times": times, "metrics": metrics or {}}))
 
         try:
             self._write(write)

@@ -87,6 +87,19 @@ def configure(engine: sa.Engine, busy_timeout: float) -> None:
         event.listen(engine, "begin", sqlite_begin)
 
 
+def upsert(bind, table: sa.Table, keys: list[str], values: dict[str, Any]):
+    """``INSERT ... ON CONFLICT (keys) DO UPDATE`` of ``values`` (SQLite >= 3.24 and
+    PostgreSQL): one statement, decided by the key's index, where a read-then-write
+    (the ORM's merge) costs a round trip and races on PostgreSQL."""
+    if bind.dialect.name == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    stmt = insert(table).values(values)
+    return stmt.on_conflict_do_update(index_elements=keys,
+                                      set_={c: stmt.excluded[c] for c in values if c not in keys})
+
+
 def schema_lock(conn: sa.Connection) -> None:
     """Inside a write transaction: hold the schema lock until it ends (SQLite's write lock
     already excludes every other writer)."""
