@@ -459,9 +459,9 @@ def test_simplex_argmax_hand_cases():
 
 
 # ====================================================================== gridworld adam
-def torch_adam_fit(batch, w, layout, steps):
+def torch_adam_fit(batch, w, layout, steps, lr=0.01):
     W = torch.zeros(4, 5, dtype=F64, requires_grad=True)
-    opt = torch.optim.Adam([W], lr=0.01, betas=(0.9, 0.999), eps=1e-8)
+    opt = torch.optim.Adam([W], lr=lr, betas=(0.9, 0.999), eps=1e-8)
     for _ in range(steps):
         opt.zero_grad()
         P = layout.effects_to_transitions(torch.softmax(W, -1))
@@ -492,6 +492,19 @@ def test_adam_fit_is_torch_adam_on_adversarial_weights(gw_batches, kind):
     np.testing.assert_allclose(W, torch_adam_fit(batch, w, D.layout, 500), rtol=0, atol=1e-12)
     assert np.abs(W).max() <= adam_logit_bound(500, 0.01, (0.9, 0.999))
     assert math.isfinite(grad_max)
+
+
+def test_adam_fit_with_large_steps_takes_the_stable_path(gw_batches):
+    """Settings whose bound on |W| exceeds exp's safe range (300 steps at lr 1: bound
+    about 2000) run the max-subtracted softmax; still torch.optim.Adam step for step
+    (logits of about +-10 here: the path, not the range, is what this checks)."""
+    D, pb, batches = gw_batches["gridworld"]
+    batch = batches[0]
+    w = transition_weights("gamps", pb, batch, D.gamma, 2.0)
+    assert adam_logit_bound(300, 1.0, (0.9, 0.999)) > 300
+    gw_, ga, gc = GridworldEffectModel(layout=D.layout, fit="adam").pooled(batch, w)
+    W, _ = adam_effect_fit(gw_.numpy(), ga.numpy(), gc.numpy(), steps=300, lr=1.0)
+    np.testing.assert_allclose(W, torch_adam_fit(batch, w, D.layout, 300, lr=1.0), rtol=1e-12, atol=1e-10)
 
 
 def test_adam_logit_bound_holds_against_worst_case_gradients():
