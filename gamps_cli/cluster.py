@@ -11,9 +11,9 @@ results: the records of the iterations they ran with the checkpoint after each, 
 rows' data (a dataset's batch, a model's fitted state, an evaluation's metrics).
 
 A run is a chain of tasks, each running a chunk of iterations (up to
-:data:`CHUNK_SECONDS` of work) from the run's last checkpoint; the driver stores every
-iteration of a chunk with its checkpoint as the local executor does, then submits the
-next chunk. A worker that dies loses at most the chunk it was running: Dask runs the
+:data:`CHUNK_SECONDS` of work) from the run's last checkpoint; the driver stores the iterations of a chunk
+with the checkpoint after them in one transaction (the rows and run state that writing
+them one by one, as the local executor does, leaves), then submits the next chunk. A worker that dies loses at most the chunk it was running: Dask runs the
 chunk again on another worker (up to ``distributed.scheduler.allowed-failures`` times,
 then the run is recorded interrupted, or failed if nothing of it is stored). A run that
 raises is recorded failed with its reason, and the others go on. Since a run resumed
@@ -53,6 +53,17 @@ WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THRE
 """The environment of the LocalCluster's worker processes (one thread, as everywhere)."""
 
 
+DASK_CONFIG = {
+    "distributed.worker.profile.enabled": False,  # its stack sampling every 10 ms costs the runs ~20%
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.scheduler.work-stealing": False,  # independent tasks, queued on the scheduler
+}
+"""The LocalCluster's settings: the tasks are pure-Python-bound computations of seconds;
+Dask's monitoring threads compete with them for the GIL. (Workers started by hand take
+the same from DASK_* environment variables, e.g. DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False.)"""
+
+
 class SchedulerError(GampsError):
     """A Dask scheduler that cannot be reached."""
 
@@ -82,10 +93,13 @@ def dask_client(scheduler: str | None, workers: int | None = None) -> Iterator[A
 
     cluster = None
     if scheduler is None:
+        import dask
+
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=":0", silence_logs=logging.ERROR, env=dict(WORKER_ENV),
-                               preload=["gamps_cli.cluster"])  # runs dask_setup in each worker
+        with dask.config.set(DASK_CONFIG):  # the nannies hand it to their workers
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=":0", silence_logs=logging.ERROR, env=dict(WORKER_ENV),
+                                   preload=["gamps_cli.cluster"])  # runs dask_setup in each worker
         client = Client(cluster)
     else:
         try:
@@ -231,44 +245,50 @@ class Chunk:
 class ChunkResult:
     run_id: int
     records: list = field(default_factory=list)
-    """(IterationRecord, checkpoint after it) of each iteration run."""
+    """The IterationRecord of each iteration run."""
+    checkpoint: bytes | None = None
+    """The run's checkpoint after the last of them."""
     status: str | None = None
     """None: the run goes on (submit its next chunk); else finished or failed."""
     reason: str = ""
     worker: str = ""
 
 
+class _ChunkDone(Exception):
+    """Raised out of run_loop's emit once a chunk's time is spent (at an iteration boundary)."""
+
+
 def run_chunk(chunk: Chunk) -> ChunkResult:
-    """On a worker: the iterations of ``chunk`` (as :func:`gamps_cli.train.run_loop` runs
-    them, from the checkpoint) until ``chunk.seconds`` have passed or the run ends. A
-    failure of the run (its dataset missing, a divergence, a bug) is returned with the
-    iterations before it, not raised: an exception of the task means a lost worker."""
+    """On a worker: the iterations of ``chunk`` -- :func:`gamps_cli.train.run_loop` from the
+    checkpoint -- until ``chunk.seconds`` have passed (then it stops after an iteration
+    whose checkpoint moved on) or the run ends. A failure of the run (its dataset missing,
+    a divergence, a bug) is returned with the iterations before it, not raised: an
+    exception of the task means a lost worker."""
     import platform
 
-    import torch
-
     from gamps_cli.runner import failure_reason
-    from gamps_cli.train import Loop, load_state, save_state
+    from gamps_cli.train import run_loop
 
     _one_thread()
     out = ChunkResult(chunk.run_id, worker=f"{platform.node()} pid {os.getpid()}")
     cfg = chunk.cfg
+    t0 = time.perf_counter()
     try:
         batch = cached_dataset(chunk.home, chunk.dataset)
+
+        def emit(rec, state: bytes) -> None:
+            out.records.append(rec)
+            out.checkpoint = state
+            ess_stop = cfg.min_ess_ratio is not None and rec.ess is not None and \
+                rec.ess / batch.n_trajectories < cfg.min_ess_ratio  # run_loop returns after this one
+            if rec.grad_norm is not None and not ess_stop and time.perf_counter() - t0 >= chunk.seconds:
+                raise _ChunkDone
+
         t0 = time.perf_counter()
-        with torch.random.fork_rng(devices=[]):
-            loop = Loop(cfg, batch, chunk.seed, load_state(chunk.checkpoint) if chunk.checkpoint else None)
-            while loop.k < cfg.iterations:
-                rec, stop = loop.step()
-                out.records.append((rec, save_state(loop.state())))
-                if stop:
-                    out.status = "finished"
-                    out.reason = f"ESS/N fell below {cfg.min_ess_ratio} at iteration {rec.k} (ESS = {rec.ess:.2f})"
-                    return out
-                if time.perf_counter() - t0 >= chunk.seconds:
-                    return out
-            out.records.append((loop.final(), save_state(loop.state())))
-            out.status = "finished"
+        out.reason = run_loop(cfg, batch, chunk.seed, emit, chunk.checkpoint)
+        out.status = "finished"
+    except _ChunkDone:
+        pass
     except Exception as e:
         out.status, out.reason = "failed", failure_reason(e)
     return out
@@ -276,8 +296,9 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
 
 def execute_runs(store, jobs: list, *, workers: int | None, scheduler: str | None, write: Callable, end: Callable,
                  stop, chunk_seconds: float | None = None) -> None:
-    """The jobs of :func:`gamps_cli.runner.execute` on a Dask cluster; ``write`` and ``end``
-    are the runner's (the driver writes). As many runs are in flight as the cluster has
+    """The jobs of :func:`gamps_cli.runner.execute` on a Dask cluster; ``write(run_id,
+    records, checkpoint)`` (a chunk in one transaction) and ``end`` are the runner's (the
+    driver writes). As many runs are in flight as the cluster has
     worker threads, plus one (so a worker finishing a chunk finds the next task waiting).
     A first SIGINT/SIGTERM (``stop.requested``) stops submitting: the chunks in flight
     are stored, then KeyboardInterrupt is raised (the runner marks the runs interrupted);
@@ -331,17 +352,18 @@ def execute_runs(store, jobs: list, *, workers: int | None, scheduler: str | Non
                 continue
             if f.status == "finished":
                 res: ChunkResult = f.result()
-                for rec, state in res.records:
-                    write(job.run_id, rec, state)
+                if res.records:
+                    write(job.run_id, res.records, res.checkpoint)
                     stored[job.run_id] = True
                 if res.status is not None:
                     end(job.run_id, res.status, res.reason)
                 elif not stop.requested:
-                    submit(job, res.records[-1][1])
+                    submit(job, res.checkpoint)
             elif f.status == "error":
                 e = f.exception()
                 if isinstance(e, KilledWorker):
-                    how = f"its Dask worker died running it, on every allowed attempt ({e})"
+                    how = (f"its Dask worker died running it, on every allowed attempt ({e}; see the workers' logs: "
+                           "out of memory, killed, or gamps not importable there)")
                     if stored[job.run_id]:
                         end(job.run_id, "interrupted", f"{how}: --resume continues it")
                     else:

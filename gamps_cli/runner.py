@@ -304,6 +304,17 @@ def execute(
         if on_iteration:
             on_iteration(run_id, rec)
 
+    def write_chunk(run_id: int, records: list[IterationRecord], state: bytes) -> None:
+        """Iterations of one run and its checkpoint after the last, in one transaction (the
+        same rows and run state as writing them one by one)."""
+        last = records[-1]
+        record_iterations(store, run_id, records, iterations_done=last.k + 1 if last.grad_norm is not None else last.k,
+                          checkpoint=state)
+        finals[run_id] = last.ret
+        if on_iteration:
+            for rec in records:
+                on_iteration(run_id, rec)
+
     def end(run_id: int, status: str, reason: str) -> None:
         if not store.end_run(run_id, status, reason):
             raise store._lease_lost(run_id)
@@ -317,7 +328,7 @@ def execute(
             if executor == "dask":
                 from gamps_cli.cluster import execute_runs
 
-                execute_runs(store, jobs, workers=workers, scheduler=scheduler, write=write, end=end, stop=stop,
+                execute_runs(store, jobs, workers=workers, scheduler=scheduler, write=write_chunk, end=end, stop=stop,
                              chunk_seconds=chunk_seconds)
             elif workers == 1 or len(jobs) <= 1:
                 with _one_thread():
@@ -331,6 +342,33 @@ def execute(
         raise
     return [Outcome(rid, by_id[rid].spec.cfg.algo, by_id[rid].spec.cfg.n_trajectories, by_id[rid].spec.seed,
                     status, reason, False, finals.get(rid)) for rid, (status, reason) in results.items()]
+
+
+def record_iterations(store: Store, run_id: int, records: list[IterationRecord], *, iterations_done: int,
+                      checkpoint: bytes) -> None:
+    """The iterations' rows and the run's checkpoint in one write transaction, by the
+    run's lease holder (LeaseLostError otherwise: nothing is written): what
+    Store.record_iteration does for one iteration, for a chunk of them."""
+    batched = getattr(store, "record_iterations", None)
+    if batched is not None:
+        return batched(run_id, records, iterations_done=iterations_done, checkpoint=checkpoint)
+    from gamps_cli.store import IterationRow, RunRow, utcnow
+    from gamps_cli.store import core, dialects
+
+    def write(s) -> None:
+        done = s.execute(sa.update(RunRow).where(store._held_here(run_id)).values(
+            iterations_done=iterations_done, checkpoint=checkpoint, status="running", heartbeat_at=utcnow()))
+        if done.rowcount != 1:
+            raise core._NotHeld  # nothing written
+        for r in records:
+            s.execute(dialects.upsert(s.get_bind(), IterationRow.__table__, ["run_id", "k"],
+                                      {"run_id": run_id, "k": r.k, "ret": r.ret, "grad_norm": r.grad_norm, "ess": r.ess,
+                                       "fit_loss": r.fit_loss, "times": r.times, "metrics": r.metrics or {}}))
+
+    try:
+        store._write(write)
+    except core._NotHeld:
+        raise store._lease_lost(run_id) from None
 
 
 def _check_checkpoint(j: Job) -> None:

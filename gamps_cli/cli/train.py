@@ -13,22 +13,14 @@ from gamps_cli.config import get_experiment
 
 
 def experiment_specs(exp, *, algo=None, n=None, iterations=None, seed=None, seeds=None, overrides=None, workers=1):
-    """The (config, seed) grid of an experiment, with command-line overrides; refused
-    (before it is built) when its runs would not fit in memory with ``workers`` processes."""
-    from gamps_cli.errors import InvalidValueError
+    """The (config, seed) grid of an experiment (:func:`gamps_cli.train.experiment_grid`),
+    with command-line overrides; refused (before it is built) when its runs would not fit
+    in memory with ``workers`` processes."""
     from gamps_cli.runner import RunSpec
-    from gamps_cli.train import ALGOS, make_config
+    from gamps_cli.train import experiment_grid
 
-    algos = [validate.algorithm("--algo", algo)] if algo else list(exp.algos or ALGOS)
-    sizes = [validate.count("--n-trajectories", n)] if n is not None else list(exp.sizes or (exp.n_trajectories,))
-    iters = validate.count("--iterations", iterations) if iterations is not None else exp.iterations
-    if seed is not None and seeds is not None:
-        raise InvalidValueError("give --seed S or --seeds K, not both")
-    seed_list = ([validate.seed("--seed", seed)] if seed is not None
-                 else range(validate.count("--seeds", seeds) if seeds is not None else exp.runs))
-    settings = {"policy_seed": exp.policy_seed, "q": exp.q, **exp.extra}
-    settings.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    cfgs = [make_config(a, exp.env, size, iters, **dict(settings)) for size in sizes for a in algos]
+    cfgs, seed_list = experiment_grid(exp, algo=algo, n=n, iterations=iterations, seed=seed, seeds=seeds,
+                                      overrides=overrides)
     check_train_memory(exp.env, cfgs, len(seed_list), workers)
     return [RunSpec(cfg, s, exp.name) for cfg in cfgs for s in seed_list]
 
