@@ -259,6 +259,24 @@ def test_one_of_many_processes_taking_over_a_run_gets_it(tmp_path, db_url):
     assert len(store.iterations_frame([run.id])) == 1
 
 
+def test_a_forked_child_never_uses_its_parents_connection(tmp_path, db_url):
+    """A Store used before a fork, then by four forked children at once and by the
+    parent again: each process opens its own connections (an inherited one, shared by
+    two processes, would mix their conversations with the server)."""
+    store = open_store(Where(tmp_path / "home", db_url))
+    assert store.runs() == []  # the pool now holds a connection of this process
+
+    def child(i: int) -> None:
+        for j in range(5):
+            store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=10 * i + j, config={},
+                          config_hash="fork", experiment=None)
+
+    run_at_once([lambda i=i: child(i) for i in range(4)])
+    assert sorted(r.seed for r in store.runs()) == sorted(10 * i + j for i in range(4) for j in range(5))
+    store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=99, config={}, config_hash="fork", experiment=None)
+    assert len(open_store(Where(tmp_path / "home", db_url)).runs()) == 21
+
+
 # =========================================================================== locked database
 def hold_write_lock(url: str, seconds: float) -> threading.Thread:
     """Another connection holding the write lock for ``seconds`` (in a thread): SQLite's

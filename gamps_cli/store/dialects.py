@@ -20,6 +20,7 @@ process inserted it first".
 from __future__ import annotations
 
 import os
+import weakref
 from typing import Any
 
 import sqlalchemy as sa
@@ -108,17 +109,18 @@ def schema_lock(conn: sa.Connection) -> None:
 
 
 def _fork_safe(engine: sa.Engine) -> None:
-    """A connection opened by another process (the parent of a fork) is never used: the
-    pool drops it (SQLAlchemy's recipe for pools and os.fork); the parent keeps its own."""
-    @event.listens_for(engine, "connect")
-    def _connect(dbapi_conn, record) -> None:
-        record.info["pid"] = os.getpid()
+    """A forked child process never uses a connection of its parent: its copy of the
+    engine starts a new pool (``dispose(close=False)``, SQLAlchemy's recipe for os.fork:
+    the parent's connections are left to the parent), before anything -- a pool's
+    pre-ping included -- could talk over a socket both processes hold."""
+    ref = weakref.ref(engine)
 
-    @event.listens_for(engine, "checkout")
-    def _checkout(dbapi_conn, record, proxy) -> None:
-        if record.info.get("pid", os.getpid()) != os.getpid():
-            record.dbapi_connection = proxy.dbapi_connection = None
-            raise exc.DisconnectionError(f"connection of pid {record.info['pid']} checked out in pid {os.getpid()}")
+    def in_child() -> None:
+        child_engine = ref()
+        if child_engine is not None:
+            child_engine.dispose(close=False)
+
+    os.register_at_fork(after_in_child=in_child)
 
 
 def sqlite_connect(dbapi_conn, _record, *, busy_ms: int) -> None:
