@@ -435,27 +435,52 @@ def test_exact_fit_on_adversarial_weights(gw_batches, kind):
         check_exact_fit(batch, w, D.layout)
 
 
+def argmax_one(w, C):
+    """:func:`simplex_argmax` on one action's groups (action 0): ``(p, KKT residual)``."""
+    p, has, _, kkt = simplex_argmax(w, np.zeros(len(w), dtype=np.int64), C)
+    assert has.tolist() == [True, False, False, False]
+    np.testing.assert_array_equal(p[1:], 0.2)  # actions without data: the uniform table
+    return p[0], kkt[0]
+
+
 def test_simplex_argmax_hand_cases():
     """Hand-solved programmes: a single group consistent with effects {0, 1} (any split is
     optimal: the objective is 0), two singleton groups (p = their weights), a group on
     {0} of weight 0.9 and one on {0, 1} of weight 0.1 (the argmax is the vertex e_0,
-    grad_1 = 0.1 < 1), and an effect no group explains (probability exactly 0)."""
+    grad_1 = 0.1 < 1), and an effect only a group of weight 1e-10 needs."""
     C = np.array([[1, 1, 0, 0, 0]], dtype=float)
-    p, _, kkt = simplex_argmax(np.array([1.0]), C)
+    p, kkt = argmax_one(np.array([1.0]), C)
     assert row_objective(np.array([1.0]), C, p) == pytest.approx(0.0, abs=1e-15) and kkt < 1e-12
-    assert p[2:].max() == 0.0
+    assert p[2:].max() == 0.0  # effects no group explains: exactly 0
     C = np.array([[1, 0, 0, 0, 0], [0, 0, 1, 0, 0]], dtype=float)
-    p, _, _ = simplex_argmax(np.array([0.3, 0.7]), C)
+    p, _ = argmax_one(np.array([0.3, 0.7]), C)
     np.testing.assert_allclose(p, [0.3, 0, 0.7, 0, 0], atol=1e-14)
     C = np.array([[1, 0, 0, 0, 0], [1, 1, 0, 0, 0]], dtype=float)
-    p, _, kkt = simplex_argmax(np.array([0.9, 0.1]), C)
+    p, kkt = argmax_one(np.array([0.9, 0.1]), C)
     np.testing.assert_allclose(p, [1, 0, 0, 0, 0], atol=1e-14)
     assert p[1] == 0.0 and kkt < 1e-12
     C = np.array([[1, 0, 0, 0, 0], [0, 1, 0, 0, 0], [1, 0, 1, 0, 0]], dtype=float)
     w = np.array([0.5, 1e-10, 0.5])
-    p, _, _ = simplex_argmax(w, C)
+    p, _ = argmax_one(w, C)
     assert p[1] == pytest.approx(1e-10, rel=1e-6)  # the tiny-weight effect keeps its tiny probability
     assert row_objective(w, C, p) >= row_objective(w, C, slsqp(w, C, p, 1e-15)) - 1e-15
+
+
+def test_simplex_argmax_solves_the_actions_independently():
+    """Batched over actions (groups in any order, padded per action): each action's
+    answer equals the one of its own groups alone."""
+    rng = np.random.default_rng(4)
+    C = rng.random((12, 5)) < 0.4
+    C[~C.any(1), 0] = True
+    a = rng.permutation(np.array([0, 0, 0, 0, 0, 2, 2, 2, 3, 3, 3, 3]))
+    w = rng.random(12) * 10.0 ** -rng.integers(0, 12, size=12)
+    p, has, _, _ = simplex_argmax(w, a, C.astype(float))
+    assert has.tolist() == [True, False, True, True]
+    np.testing.assert_array_equal(p[1], 0.2)
+    for b in (0, 2, 3):
+        alone, _ = argmax_one(w[a == b], C[a == b].astype(float))
+        wb, Cb = w[a == b], C[a == b].astype(float)
+        assert row_objective(wb, Cb, p[b]) == pytest.approx(row_objective(wb, Cb, alone), abs=1e-14)
 
 
 # ====================================================================== gridworld adam

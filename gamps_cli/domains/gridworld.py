@@ -160,9 +160,10 @@ class GridworldEffectModel(TransitionModel):
 
     - ``fit="exact"``: the argmax. The objective is concave in the effect probabilities and
       separates over actions, so per action a concave programme on the 5-simplex, solved
-      by a primal-dual interior-point Newton method (:func:`simplex_argmax`: the optimum
-      may lie on the simplex's boundary, or put probabilities of 1e-10 on effects only
-      transitions of tiny weight need), to a duality gap below 1e-15; no scipy.
+      for the 4 actions at once by a primal-dual interior-point Newton method
+      (:func:`simplex_argmax`: the optimum may lie on the simplex's boundary, or put
+      probabilities of 1e-10 on effects only transitions of tiny weight need), to a
+      duality gap below 1e-15; no scipy.
     - ``fit="adam"``: the paper's protocol (App. B.1, SPEC §2 v1): ``steps`` full-batch Adam
       steps (lr ``lr``, betas (0.9, 0.999), eps 1e-8) on ``-sum w log p_hat`` from ``W = 0``,
       every fit (:func:`adam_effect_fit`). It stops short of the argmax where the weights
@@ -236,15 +237,8 @@ class GridworldEffectModel(TransitionModel):
             W, grad_max = adam_effect_fit(gw_.numpy(), ga.numpy(), gc.numpy().astype(float), steps=self.steps, lr=self.lr)
             self.W = torch.from_numpy(W)
             return FitResult(loss=nll(self.effect_probs()), iterations=self.steps, converged=grad_max < 1e-6)
-        p = np.full((gw.N_ACTIONS, gw.N_EFFECTS), 1.0 / gw.N_EFFECTS)  # actions without data keep the uniform table
-        w_np, a_np, c_np = gw_.numpy(), ga.numpy(), gc.numpy()
-        converged, iters = True, 0
-        for a in range(gw.N_ACTIONS):  # 4 independent 5-simplex programmes
-            sel = a_np == a
-            if sel.any():
-                p[a], nit, kkt = simplex_argmax(w_np[sel], c_np[sel])
-                converged &= kkt < 1e-8
-                iters += nit
+        p, has_data, iters, kkt = simplex_argmax(gw_.numpy(), ga.numpy(), gc.numpy())  # the 4 actions at once
+        iters, converged = int(iters.sum()), bool((kkt[has_data] < 1e-8).all())
         self.W = torch.log(torch.from_numpy(p).clamp_min(1e-300))
         return FitResult(loss=nll(self.effect_probs()), iterations=iters, converged=bool(converged))
 
@@ -366,71 +360,101 @@ def _adam_effect_fit_stable(w, onehot, C, *, steps, lr, betas, eps) -> tuple[np.
     return W, float(np.abs(effect_nll_grad(W, w, onehot, C)).max())
 
 
-def simplex_argmax(w: np.ndarray, C: np.ndarray, *, max_iter: int = 100) -> tuple[np.ndarray, int, float]:
-    """``argmax_p sum_g w_g log(C_g . p)`` over the simplex of ``C.shape[1]`` effects
-    (weights rescaled to sum to one): ``(p, Newton iterations, KKT residual)``.
+def simplex_argmax(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, max_iter: int = 100
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per action ``b``, ``argmax_p sum_{g: a_g = b} w_g log(C_g . p)`` over the 5-simplex
+    (each action's weights rescaled to sum to one): ``(p [A, M], has_data [A],
+    Newton iterations [A], KKT residual [A])``; actions without data keep the uniform table.
 
-    A concave programme whose optimum may be on the boundary: a primal-dual interior-point
-    Newton method on its KKT conditions ``grad_m - nu + s_m = 0``, ``sum p = 1``,
-    ``p_m s_m = tau`` (``p, s >= 0``, ``grad = C^T (w / C p)``, ``nu = 1`` at the optimum),
-    ``tau = mu / 10`` with ``mu = p . s / k`` the duality measure, steps to 99 % of the
-    boundary, until ``mu < 1e-16`` (then the objective is within ``k mu`` of the optimum)
-    and the residuals are below 1e-13. Each Newton system is ``(k + 1) x (k + 1)``:
-    ``[[A + S/P, 1], [1^T, 0]]`` with ``A = C^T diag(w / lik^2) C``. Effects that no group
-    is consistent with get 0 at once; at the end, probabilities below 1e-12 of clearly
-    inactive effects (``grad_m < 1 - 1e-6``) are set to exactly 0 when that keeps the
-    objective finite and within 1e-15. The KKT residual returned is
+    A concave programme whose optimum may be on the boundary (or put 1e-10 on effects
+    only transitions of tiny weight need): a primal-dual interior-point Newton method on
+    its KKT conditions ``grad_m - nu + s_m = 0``, ``sum p = 1``, ``p_m s_m = tau``
+    (``p, s >= 0``, ``grad = C^T (w / C p)``, ``nu = 1`` at the optimum), ``tau = mu / 10``
+    with ``mu = p . s / M`` the duality measure, steps to 99 % of the boundary, until
+    ``mu < 1e-16`` (the objective is then within ``M mu`` of the optimum) and the
+    residuals are below 1e-13, or until the step stalls (rounding). The actions are
+    solved together: their groups padded to ``[A, G, M]`` (padding rows: weight 0, all
+    effects consistent) and each Newton step one batched ``(M + 1) x (M + 1)`` solve of
+    ``[[A_b + S/P, 1], [1^T, 0]]``, ``A_b = C^T diag(w / lik^2) C``. At the end,
+    probabilities below 1e-12 of clearly inactive effects (``grad_m < 1 - 1e-6``: among
+    them every effect no group is consistent with) are set to exactly 0 where that keeps
+    the objective finite and within 1e-15. The KKT residual is
     ``max(max_m |p_m (grad_m - 1)|, max_{m: p_m = 0} (grad_m - 1)^+)`` (0 at the optimum):
-    the gradient in the softmax logits, and the gain an effect held at exactly 0 would bring."""
+    the gradient in the softmax logits, and the gain an effect held at 0 would bring."""
+    A, M = gw.N_ACTIONS, gw.N_EFFECTS
     w = np.asarray(w, dtype=np.float64)
-    w = w / w.sum()
+    a = np.asarray(a, dtype=np.int64)
     C = np.asarray(C, dtype=np.float64)
-    M = C.shape[1]
-    used = C.any(0)
-    Cu = C[:, used]
-    k = Cu.shape[1]
-    out = np.zeros(M)
-    if k == 1:
-        out[used] = 1.0
-        return out, 0, 0.0
-    p = np.full(k, 1.0 / k)
-    grad = Cu.T @ (w / (Cu @ p))
-    nu = 1.0
-    s = np.maximum(nu - grad, 0.0) + 1e-2
-    K = np.zeros((k + 1, k + 1))
-    K[:k, k] = K[k, :k] = 1.0
-    it = 0
+    wsum = np.bincount(a, weights=w, minlength=A)
+    has = wsum > 0
+    p_out = np.full((A, M), 1.0 / M)
+    iters, kkt = np.zeros(A, dtype=np.int64), np.zeros(A)
+    acts = np.flatnonzero(has)
+    if acts.size == 0:
+        return p_out, has, iters, kkt
+    row = np.searchsorted(acts, a)  # the batch row of each group
+    idx = np.arange(len(a))
+    slot = ((a[None, :] == a[:, None]) & (idx[None, :] < idx[:, None])).sum(1)  # its place among its action's groups
+    B, G = acts.size, int(slot.max()) + 1
+    Wb, Cb = np.zeros((B, G)), np.ones((B, G, M))
+    Wb[row, slot] = w / wsum[a]
+    Cb[row, slot] = C
+    Ct = np.ascontiguousarray(Cb.transpose(0, 2, 1))
+    p = np.full((B, M), 1.0 / M)
+    grad = (Ct @ (Wb / (Cb @ p[..., None])[..., 0])[..., None])[..., 0]
+    nu = np.ones(B)
+    s = np.maximum(1.0 - grad, 0.0) + 1e-2
+    K = np.zeros((B, M + 1, M + 1))
+    K[:, :M, M] = K[:, M, :M] = 1.0
+    diag = np.arange(M)
+    done = np.zeros(B, dtype=bool)
     for it in range(1, max_iter + 1):
-        lik = Cu @ p
-        grad = Cu.T @ (w / lik)
-        mu = float(p @ s) / k
-        r_d = grad - nu + s
-        r_p = 1.0 - p.sum()
-        if mu < 1e-16 and np.abs(r_d).max() < 1e-13 and abs(r_p) < 1e-13:
-            it -= 1
+        lik = (Cb @ p[..., None])[..., 0]
+        grad = (Ct @ (Wb / lik)[..., None])[..., 0]
+        mu = (p * s).sum(-1) / M
+        r_d = grad - nu[:, None] + s
+        r_p = 1.0 - p.sum(-1)
+        done |= (mu < 1e-16) & (np.abs(r_d).max(-1) < 1e-13) & (np.abs(r_p) < 1e-13)
+        if done.all():
             break
-        A = (Cu * (w / lik**2)[:, None]).T @ Cu
-        r_c = (0.1 * mu if it > 1 else mu) - p * s
-        K[:k, :k] = A + np.diag(s / p)
-        sol = np.linalg.solve(K, np.concatenate([r_d + r_c / p, [r_p]]))
-        dp, dnu = sol[:k], sol[k]
-        ds = (r_c - s * dp) / p
-        alpha = 1.0
-        for x, dx in ((p, dp), (s, ds)):
-            neg = dx < 0
-            if neg.any():
-                alpha = min(alpha, 0.99 * float((-x[neg] / dx[neg]).min()))
-        if alpha < 1e-14:
-            break  # stalled (rounding): the current point is the answer
-        p, s, nu = p + alpha * dp, s + alpha * ds, nu + alpha * dnu
-    p = p / p.sum()
-    grad = Cu.T @ (w / (Cu @ p))
-    snap = (p < 1e-12) & (grad < 1.0 - 1e-6)
-    if snap.any():
-        q = np.where(snap, 0.0, p)
-        q /= q.sum()
-        lik_q = Cu @ q
-        if (lik_q > 0).all() and float(w @ np.log(lik_q)) >= float(w @ np.log(Cu @ p)) - 1e-15:
-            p, grad = q, Cu.T @ (w / lik_q)
-    out[used] = p
-    return out, it, max(float(np.abs(p * (grad - 1.0)).max()), float(np.maximum(grad - 1.0, 0.0)[p == 0].max(initial=0.0)))
+        go = ~done  # the Newton step of the actions still running
+        iters[acts[go]] = it
+        pg, sg, lg, Wg, Cg, Ctg = p[go], s[go], lik[go], Wb[go], Cb[go], Ct[go]
+        Kg = K[go]
+        Kg[:, :M, :M] = Ctg @ (Cg * (Wg / lg**2)[..., None])
+        Kg[:, diag, diag] += sg / pg
+        r_c = (0.1 * mu[go] if it > 1 else mu[go])[:, None] - pg * sg
+        rhs = np.concatenate([r_d[go] + r_c / pg, r_p[go][:, None]], axis=1)[..., None]
+        try:
+            sol = np.linalg.solve(Kg, rhs)[..., 0]
+        except np.linalg.LinAlgError:  # singular to rounding (effects the data cannot tell apart): least squares
+            sol = (np.linalg.pinv(Kg) @ rhs)[..., 0]
+        dp, dnu = sol[:, :M], sol[:, M]
+        ds = (r_c - sg * dp) / pg
+        with np.errstate(divide="ignore", invalid="ignore"):
+            to_p = np.where(dp < 0, -pg / dp, np.inf).min(-1)
+            to_s = np.where(ds < 0, -sg / ds, np.inf).min(-1)
+        alpha = np.minimum(1.0, 0.99 * np.minimum(to_p, to_s))
+        stalled = ~(alpha >= 1e-14)  # (rounding, or a non-finite step): the current point is the answer
+        alpha[stalled] = 0.0
+        p[go], s[go], nu[go] = pg + alpha[:, None] * dp, sg + alpha[:, None] * ds, nu[go] + alpha * dnu
+        done[np.flatnonzero(go)[stalled]] = True
+    p /= p.sum(-1, keepdims=True)
+
+    def objective(q):
+        lik = (Cb @ q[..., None])[..., 0]
+        with np.errstate(divide="ignore"):
+            return (Wb * np.log(lik)).sum(-1), lik
+
+    f, lik = objective(p)
+    grad = (Ct @ (Wb / lik)[..., None])[..., 0]
+    q = np.where((p < 1e-12) & (grad < 1.0 - 1e-6), 0.0, p)
+    q /= q.sum(-1, keepdims=True)
+    f_q, lik_q = objective(q)
+    take = np.isfinite(f_q) & (lik_q > 0).all(-1) & (f_q >= f - 1e-15)
+    p[take] = q[take]
+    lik = (Cb @ p[..., None])[..., 0]
+    grad = (Ct @ (Wb / lik)[..., None])[..., 0]
+    kkt[acts] = np.maximum(np.abs(p * (grad - 1.0)).max(-1), np.where(p == 0, np.maximum(grad - 1.0, 0.0), 0.0).max(-1))
+    p_out[acts] = p
+    return p_out, has, iters, kkt
