@@ -536,3 +536,45 @@ def test_an_iteration_recorded_again_replaces_its_row(tmp_path, db_url):
     assert (row["k"], row["return"], row["ess"], row["fit_loss"], row["time_fit"]) == (0, -0.5, 3.0, 0.25, 0.75)
     assert pd.isna(row["grad_norm"]) and np.isnan(row["bound"])
     assert store.get_run(run.id).checkpoint == b"b"
+
+
+def test_a_chunk_of_iterations_is_recorded_in_one_transaction(tmp_path, db_url):
+    """record_iterations (the Dask executor's chunks): every row and the checkpoint after
+    them, or nothing when this process does not hold the run; a row of a k the run has
+    is replaced."""
+    from gamps_cli.train import IterationRecord
+
+    store = make_store(tmp_path, db_url)
+    run = store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={}, config_hash="h", experiment=None)
+    store.record_iteration(run.id, k=0, ret=-9.0, grad_norm=None, ess=None, fit_loss=None, times={},
+                           iterations_done=1, checkpoint=b"a")
+    chunk = [IterationRecord(k, -1.0 + k, 0.5 * k, 2.0, None, {"fit": 0.1 * k}, {"bound": 1.0 + k}) for k in range(3)]
+    store.record_iterations(run.id, chunk, iterations_done=3, checkpoint=b"after-3")
+    frame = store.iterations_frame([run.id]).set_index("k")
+    assert frame["return"].tolist() == [-1.0, 0.0, 1.0] and frame["bound"].tolist() == [1.0, 2.0, 3.0]
+    assert frame["time_fit"].tolist() == [0.0, 0.1, 0.2] and frame["grad_norm"].tolist() == [0.0, 0.5, 1.0]
+    row = store.get_run(run.id)
+    assert (row.iterations_done, row.checkpoint) == (3, b"after-3")
+    assert store.end_run(run.id, "interrupted", "test")  # released: the next chunk is refused whole
+    with pytest.raises(store_mod.LeaseLostError):
+        store.record_iterations(run.id, [IterationRecord(3, 5.0), IterationRecord(4, 6.0)], iterations_done=5,
+                                checkpoint=b"late")
+    assert len(store.iterations_frame([run.id])) == 3 and store.get_run(run.id).checkpoint == b"after-3"
+
+
+def test_heartbeats_follow_the_database_clock(tmp_path, pg_url, monkeypatch):
+    """PostgreSQL (hosts sharing a server may disagree about the time): a lease's
+    heartbeat is the server's time even on a host whose clock is an hour behind, and its
+    age is measured on that clock; so another host does not take the live run for dead."""
+    store = make_store(tmp_path, pg_url)
+    behind = dt.timedelta(hours=1)
+    real_utcnow = store_mod.core.utcnow
+    monkeypatch.setattr(store_mod.core, "utcnow", lambda: real_utcnow() - behind)  # this host's clock
+    run = store.add_run(algo="gamps", env_id=GRID.env_id, dataset_id=None, seed=0, config={}, config_hash="h", experiment=None)
+    store.heartbeat([run.id])
+    store.record_iteration(run.id, k=0, ret=0.0, grad_norm=None, ess=None, fit_loss=None, times={}, iterations_done=1,
+                           checkpoint=b"c")
+    server_now = store.lease_clock()
+    beat = store.get_run(run.id).heartbeat_at
+    assert abs((server_now - beat).total_seconds()) < 30 and abs((real_utcnow() - beat).total_seconds()) < 30
+    assert 0 <= (server_now - beat).total_seconds() < store_mod.LEASE_SECONDS

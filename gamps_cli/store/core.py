@@ -3,6 +3,7 @@ identity indexes, run leases, and the queries the commands use (see :mod:`gamps_
 
 from __future__ import annotations
 
+import datetime as dt
 import functools
 import hashlib
 import io
@@ -652,7 +653,8 @@ class Store:
 
         def insert(s: Session) -> RunRow:
             row = RunRow(algo=algo, env_id=env_id, dataset_id=dataset_id, seed=seed, config=config, config_hash=config_hash,
-                         experiment=experiment, status="running", lease_host=host, lease_pid=pid, heartbeat_at=utcnow())
+                         experiment=experiment, status="running", lease_host=host, lease_pid=pid,
+                         heartbeat_at=self._now_in(s))
             s.add(row)
             return row
 
@@ -676,6 +678,24 @@ class Store:
         self._write(delete)
 
     # -- leases -------------------------------------------------------------------
+    # Heartbeats are written and aged by one clock: on PostgreSQL the server's (hosts
+    # sharing it may disagree about the time: a host whose clock is behind would
+    # otherwise look dead to the others), on SQLite this host's.
+    def _now_sql(self):
+        """The lease clock's now, as a value or SQL expression for a statement."""
+        return dialects.utc_now_sql() if self.engine.dialect.name == "postgresql" else utcnow()
+
+    def _now_in(self, s: Session) -> dt.datetime:
+        """The lease clock's now, read inside the transaction of ``s``."""
+        return s.scalar(sa.select(dialects.utc_now_sql())) if self.engine.dialect.name == "postgresql" else utcnow()
+
+    def lease_clock(self) -> dt.datetime:
+        """The lease clock's now (naive UTC)."""
+        if self.engine.dialect.name != "postgresql":
+            return utcnow()
+        with self.reading() as s:
+            return self._now_in(s)
+
     def lease_holder(self, run: RunRow) -> Lease | None:
         """The live process, other than this one, that holds the running run; None when
         none does: the run is not running, has no lease (schema <= 3, or its owner
@@ -683,7 +703,7 @@ class Store:
         this host and is gone."""
         if run.status != "running" or run.lease_pid is None or (run.lease_host, run.lease_pid) == this_process():
             return None
-        age = (utcnow() - run.heartbeat_at).total_seconds() if run.heartbeat_at else float("inf")
+        age = (self.lease_clock() - run.heartbeat_at).total_seconds() if run.heartbeat_at else float("inf")
         if age > LEASE_SECONDS or (run.lease_host == platform.node() and not pid_alive(run.lease_pid)):
             return None
         return Lease(host=run.lease_host or "", pid=run.lease_pid, age=max(age, 0.0))
@@ -696,7 +716,7 @@ class Store:
         cas = sa.update(t).where(
             t.id == run.id, t.status == run.status, t.lease_host.is_not_distinct_from(run.lease_host),
             t.lease_pid.is_not_distinct_from(run.lease_pid), t.heartbeat_at.is_not_distinct_from(run.heartbeat_at),
-        ).values(status="running", lease_host=host, lease_pid=pid, heartbeat_at=utcnow())
+        ).values(status="running", lease_host=host, lease_pid=pid, heartbeat_at=self._now_sql())
         return self._write(lambda s: s.execute(cas).rowcount) == 1
 
     def _held_here(self, run_id: int):
@@ -707,7 +727,7 @@ class Store:
         """Renew this process's leases of these runs."""
         host, pid = this_process()
         stmt = (sa.update(RunRow).where(RunRow.id.in_(run_ids), RunRow.lease_host == host, RunRow.lease_pid == pid)
-                .values(heartbeat_at=utcnow()))
+                .values(heartbeat_at=self._now_sql()))
         self._write(lambda s: s.execute(stmt))
 
     def _lease_lost(self, run_id: int) -> LeaseLostError:
@@ -721,17 +741,31 @@ class Store:
                          fit_loss: float | None, times: dict[str, float], iterations_done: int, checkpoint: bytes,
                          metrics: dict[str, Any] | None = None) -> None:
         """The iteration's row and the run's checkpoint, in one transaction, by the run's
-        lease holder (:class:`LeaseLostError` otherwise: nothing is written)."""
+        lease holder (:class:`LeaseLostError` otherwise: nothing is written). A row of
+        this ``k`` the run has is replaced."""
+        self._record(run_id, [{"k": k, "ret": ret, "grad_norm": grad_norm, "ess": ess, "fit_loss": fit_loss,
+                               "times": times, "metrics": metrics or {}}], iterations_done, checkpoint)
+
+    def record_iterations(self, run_id: int, records: list[Any], *, iterations_done: int, checkpoint: bytes) -> None:
+        """Several iterations' rows (objects with ``k, ret, grad_norm, ess, fit_loss, times,
+        metrics``, e.g. train.IterationRecord) and the run's checkpoint after them, in one
+        transaction, as :meth:`record_iteration` writes one."""
+        self._record(run_id, [{"k": r.k, "ret": r.ret, "grad_norm": r.grad_norm, "ess": r.ess, "fit_loss": r.fit_loss,
+                               "times": r.times or {}, "metrics": r.metrics or {}} for r in records],
+                     iterations_done, checkpoint)
+
+    def _record(self, run_id: int, rows: list[dict[str, Any]], iterations_done: int, checkpoint: bytes) -> None:
+        rows = list({r["k"]: {"run_id": run_id, **r} for r in rows}.values())  # one row per k (the last)
+
         def write(s: Session) -> None:
             # The run's row first: on PostgreSQL the update locks it until the commit, so a
-            # process taking the run over waits for (or excludes) this iteration.
+            # process taking the run over waits for (or excludes) these iterations.
             done = s.execute(sa.update(RunRow).where(self._held_here(run_id)).values(
-                iterations_done=iterations_done, checkpoint=checkpoint, status="running", heartbeat_at=utcnow()))
+                iterations_done=iterations_done, checkpoint=checkpoint, status="running", heartbeat_at=self._now_sql()))
             if done.rowcount != 1:
                 raise _NotHeld  # nothing written
-            s.execute(dialects.upsert(s.get_bind(), IterationRow.__table__, ["run_id", "k"],
-                                      {"run_id": run_id, "k": k, "ret": ret, "grad_norm": grad_norm, "ess": ess,
-                                       "fit_loss": fit_loss, "times": times, "metrics": metrics or {}}))
+            if rows:
+                s.execute(dialects.upsert(s.get_bind(), IterationRow.__table__, ["run_id", "k"], rows))
 
         try:
             self._write(write)

@@ -88,17 +88,24 @@ def configure(engine: sa.Engine, busy_timeout: float) -> None:
         event.listen(engine, "begin", sqlite_begin)
 
 
-def upsert(bind, table: sa.Table, keys: list[str], values: dict[str, Any]):
-    """``INSERT ... ON CONFLICT (keys) DO UPDATE`` of ``values`` (SQLite >= 3.24 and
-    PostgreSQL): one statement, decided by the key's index, where a read-then-write
-    (the ORM's merge) costs a round trip and races on PostgreSQL."""
+def upsert(bind, table: sa.Table, keys: list[str], rows: dict[str, Any] | list[dict[str, Any]]):
+    """``INSERT ... ON CONFLICT (keys) DO UPDATE`` of ``rows`` (one or several with the
+    same columns and distinct keys; SQLite >= 3.24 and PostgreSQL): one statement,
+    decided by the key's index, where a read-then-write (the ORM's merge) costs a round
+    trip and races on PostgreSQL."""
     if bind.dialect.name == "postgresql":
         from sqlalchemy.dialects.postgresql import insert
     else:
         from sqlalchemy.dialects.sqlite import insert
-    stmt = insert(table).values(values)
-    return stmt.on_conflict_do_update(index_elements=keys,
-                                      set_={c: stmt.excluded[c] for c in values if c not in keys})
+    stmt = insert(table).values(rows)
+    columns = (rows[0] if isinstance(rows, list) else rows).keys()
+    return stmt.on_conflict_do_update(index_elements=keys, set_={c: stmt.excluded[c] for c in columns if c not in keys})
+
+
+def utc_now_sql():
+    """PostgreSQL's clock as naive UTC (the type of the store's DateTime columns): its
+    transaction's start time."""
+    return sa.func.timezone("UTC", sa.func.now(), type_=sa.DateTime())
 
 
 def schema_lock(conn: sa.Connection) -> None:
