@@ -221,15 +221,12 @@ def reward_and_termination(
     """
     x = _as_float(x)
     x_next = _as_float(x_next)
-    shape = torch.broadcast_shapes(x.shape, x_next.shape)
-    x_next = x_next.expand(shape)
-    short = x_next > 0.0
-    lost = x_next < -HOLE_OVERSHOOT
-    reward = torch.full(shape, REWARD_HOLE, dtype=DTYPE, device=x_next.device)
-    reward = torch.where(short, torch.full_like(reward, REWARD_STEP), reward)
-    reward = torch.where(lost, torch.full_like(reward, REWARD_LOST), reward)
-    terminated = ~short
-    return reward, terminated
+    if x.shape != x_next.shape:
+        x_next = x_next.expand(torch.broadcast_shapes(x.shape, x_next.shape))
+    short = x_next > 0.0  # scalar branches of torch.where: no full tensors per call (hot in rollouts)
+    reward = torch.where(x_next < -HOLE_OVERSHOOT, REWARD_LOST, torch.full_like(x_next, REWARD_HOLE, dtype=DTYPE))
+    reward = torch.where(short, REWARD_STEP, reward)
+    return reward, ~short
 
 
 def step_batch(

@@ -25,7 +25,7 @@ class FitResult:
     loss: float
     """Weighted negative log-likelihood at the optimum (weights sum to one)."""
     iterations: int
-    """Optimiser iterations (EM steps, epochs)."""
+    """Optimiser iterations (Adam steps, Newton iterations, epochs)."""
     converged: bool
 
 

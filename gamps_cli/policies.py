@@ -191,6 +191,8 @@ class GaussianPolicy(Policy):
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
         """``[..., D_a]`` (an elementwise product and sum: independent of the batch)."""
         phi = self.features(obs)
+        if self.weights.shape[0] == 1:  # one action dimension: the same products and sum, no broadcast axis
+            return (phi * self.weights[0]).sum(-1, keepdim=True)
         return (phi[..., None, :] * self.weights).sum(-1)
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
