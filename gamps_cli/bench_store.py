@@ -29,12 +29,6 @@ REPEATS = 5
 """Measurements per backend (after one warm-up)."""
 
 
-def _stats(xs: list[float]) -> dict[str, Any]:
-    xs = sorted(xs)
-    q1, _, q3 = statistics.quantiles(xs, n=4, method="inclusive") if len(xs) > 1 else (xs[0],) * 3
-    return {"median": statistics.median(xs), "q1": q1, "q3": q3, "min": xs[0], "max": xs[-1], "n": len(xs)}
-
-
 def real_iteration() -> dict[str, Any]:
     """The checkpoint, times and metrics of the last iteration of a real run (gridworld,
     GAMPS, N = 20, 2 iterations, in a temporary SQLite store)."""
@@ -75,6 +69,7 @@ def bench_write_rate(pg_url: str | None, n: int = 200, repeats: int = REPEATS) -
     ``pg_url`` None: a temporary PostgreSQL server, or the PostgreSQL figure skipped
     (with the reason) when this machine has no server binaries."""
     from gamps_cli import pgserver
+    from gamps_cli.bench import stats
     from gamps_cli.store import Store
 
     payload = real_iteration()
@@ -100,7 +95,7 @@ def bench_write_rate(pg_url: str | None, n: int = 200, repeats: int = REPEATS) -
                 if r:
                     rates[name].append(rate)
         for name, store in stores.items():
-            out[name] = {"rows_per_s": _stats(rates[name]), "ms_per_row": 1e3 / statistics.median(rates[name]),
+            out[name] = {"rows_per_s": stats(rates[name]), "ms_per_row": 1e3 / statistics.median(rates[name]),
                          "durability": ("WAL, synchronous=NORMAL (commits not fsynced)" if name == "sqlite"
                                         else "server settings (PostgreSQL's default: every commit fsynced)")}
             store.engine.dispose()
