@@ -19,6 +19,7 @@ database and deletes them after.
 from __future__ import annotations
 
 import contextlib
+import os
 import statistics
 import tempfile
 import time
@@ -53,7 +54,7 @@ def real_iteration() -> dict[str, Any]:
 def _measure(store, payload: dict[str, Any], n: int, tag: str) -> float:
     """Rows per second of ``n`` record_iteration calls on a new run of this process."""
     run, _ = store.get_or_add_run(algo="gamps", env_id="bench/store", dataset_id=None, seed=0, config={"bench": tag},
-                                  config_hash=f"bench-store-{tag}", experiment=None)
+                                  config_hash=f"bench-store-{os.getpid()}-{time.time_ns()}-{tag}", experiment=None)
     t0 = time.perf_counter()
     for k in range(n):
         store.record_iteration(run.id, k=k, ret=payload["ret"], grad_norm=payload["grad_norm"], ess=payload["ess"],
