@@ -74,10 +74,10 @@ figure1: $(STAMP)  ## Figure 1b/1c: empirical vs GAMPS weight heatmaps
 	$(GAMPS) collect gridworld --n 1000 --seed 0
 	$(GAMPS) report weights --n 1000 --out figures
 
-bench: $(STAMP)  ## timings of the protocols; prints them and saves gamps-results/bench.json
+bench: $(STAMP) postgres  ## timings of the protocols; prints them and saves gamps-results/bench.json
 	$(BIN)/python -m gamps_cli.bench --out gamps-results/bench.json
 
-bench-quick: $(STAMP)  ## the benchmarks without the long grids
+bench-quick: $(STAMP) postgres  ## the benchmarks without the long grids
 	$(BIN)/python -m gamps_cli.bench --quick --skip-cli --out gamps-results/bench-quick.json
 
 clean:

@@ -178,7 +178,7 @@ def _location(args, kwargs) -> tuple[str, str]:
         return "", ""
     g = globals_of(ctx)
     if g._store is not None:
-        return str(g._store.home), g._store.url
+        return str(g._store.home), g._store.shown  # the URL without its password
     return g.home or "", g.db or ""
 
 

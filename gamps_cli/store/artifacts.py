@@ -62,12 +62,12 @@ def checked_bytes(path: Path, sha: str, what: str) -> bytes:
 
 
 def dataset_bytes(batch: TrajectoryBatch) -> bytes:
-    """The batch as a Parquet file (one row per transition, :meth:`TrajectoryBatch.to_frame`)."""
-    import pyarrow as pa
+    """The batch as a Parquet file (one row per transition, :meth:`TrajectoryBatch.to_table`:
+    the columns of ``to_frame``, written through pyarrow alone, without pandas)."""
     import pyarrow.parquet as pq
 
     buf = io.BytesIO()
-    pq.write_table(pa.Table.from_pandas(batch.to_frame(), preserve_index=False), buf)
+    pq.write_table(batch.to_table(), buf)
     return buf.getvalue()
 
 

@@ -500,11 +500,11 @@ class Store:
             row = self.get_dataset(row)
         data = self._checked_bytes(row.path, row.sha256, f"dataset {row.id}")
         try:
-            df = pq.read_table(pa.BufferReader(data)).to_pandas()
+            table = pq.read_table(pa.BufferReader(data))
         except (pa.ArrowException, OSError) as e:
             raise CorruptArtifactError(f"dataset {row.id} file {self.artifact_path(row.path)} is not readable Parquet ({e}): "
                                        "delete it and rerun the stage that made it") from None
-        return TrajectoryBatch.from_frame(df, source=f"dataset {row.id} file {self.artifact_path(row.path)}",
+        return TrajectoryBatch.from_table(table, source=f"dataset {row.id} file {self.artifact_path(row.path)}",
                                           bounds=_bounds_of(row.env_id))
 
     # -- models ---------------------------------------------------------------
