@@ -308,8 +308,8 @@ def execute(
         """Iterations of one run and its checkpoint after the last, in one transaction (the
         same rows and run state as writing them one by one)."""
         last = records[-1]
-        record_iterations(store, run_id, records, iterations_done=last.k + 1 if last.grad_norm is not None else last.k,
-                          checkpoint=state)
+        store.record_iterations(run_id, records, iterations_done=last.k + 1 if last.grad_norm is not None else last.k,
+                                checkpoint=state)
         finals[run_id] = last.ret
         if on_iteration:
             for rec in records:
@@ -342,44 +342,6 @@ def execute(
         raise
     return [Outcome(rid, by_id[rid].spec.cfg.algo, by_id[rid].spec.cfg.n_trajectories, by_id[rid].spec.seed,
                     status, reason, False, finals.get(rid)) for rid, (status, reason) in results.items()]
-
-
-def record_iterations(store: Store, run_id: int, records: list[IterationRecord], *, iterations_done: int,
-                      checkpoint: bytes) -> None:
-    """The iterations' rows and the run's checkpoint in one write transaction, by the
-    run's lease holder (LeaseLostError otherwise: nothing is written): what
-    Store.record_iteration does for one iteration, for a chunk of them."""
-    batched = getattr(store, "record_iterations", None)
-    if batched is not None:
-        return batched(run_id, records, iterations_done=iterations_done, checkpoint=checkpoint)
-    from gamps_cli.store import IterationRow, RunRow, core, utcnow
-
-    rows = [{"run_id": run_id, "k": r.k, "ret": r.ret, "grad_norm": r.grad_norm, "ess": r.ess, "fit_loss": r.fit_loss,
-             "times": r.times, "metrics": r.metrics or {}} for r in records]
-
-    def write(s) -> None:
-        # the run's row first: on PostgreSQL it stays locked until the commit (as in record_iteration)
-        done = s.execute(sa.update(RunRow).where(store._held_here(run_id)).values(
-            iterations_done=iterations_done, checkpoint=checkpoint, status="running", heartbeat_at=utcnow()))
-        if done.rowcount != 1:
-            raise core._NotHeld  # nothing written
-        s.execute(_upsert_many(s.get_bind(), IterationRow.__table__, ["run_id", "k"], rows))
-
-    try:
-        store._write(write)
-    except core._NotHeld:
-        raise store._lease_lost(run_id) from None
-
-
-def _upsert_many(bind, table: sa.Table, keys: list[str], rows: list[dict[str, Any]]):
-    """One ``INSERT ... VALUES (...), (...) ON CONFLICT (keys) DO UPDATE`` of the rows
-    (store.dialects.upsert for many rows: one statement instead of one per row)."""
-    if bind.dialect.name == "postgresql":
-        from sqlalchemy.dialects.postgresql import insert
-    else:
-        from sqlalchemy.dialects.sqlite import insert
-    stmt = insert(table).values(rows)
-    return stmt.on_conflict_do_update(index_elements=keys, set_={c: stmt.excluded[c] for c in rows[0] if c not in keys})
 
 
 def _check_checkpoint(j: Job) -> None:
