@@ -373,7 +373,7 @@ def minigolf_nll(params: np.ndarray, z: np.ndarray, d: np.ndarray, w: np.ndarray
     lp = np.where(pos, -0.5 * u**2 - ls - 0.5 * math.log(2 * math.pi), log_ndtr(-mu / sig))
     # d lp / d mu and d lp / d log sigma: u / sigma and u^2 - 1 where d > 0; at d = 0
     # with k = -mu / sigma and h = phi(k) / Phi(k): -h / sigma and h mu / sigma.
-    k = -mu / sig
+    k = np.where(pos, 0.0, -mu / sig)  # only the d = 0 terms need it
     h = np.exp(-0.5 * k**2 - 0.5 * math.log(2 * math.pi) - log_ndtr(k))
     g_mu = np.where(pos, u / sig, -h / sig)
     g_ls = np.where(pos, u**2 - 1.0, h * mu / sig)
