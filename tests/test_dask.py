@@ -318,7 +318,7 @@ def test_sigint_to_the_process_group_interrupts_and_resume_finishes(tmp_path):
     workers): the workers leave it to the driver, which stores the chunks under way,
     marks the runs interrupted, closes its cluster and exits 130; --resume finishes the
     runs equal to the local executor's."""
-    args = ("train", "-a", "gamps", "--env", "gridworld", "-n", 200, "-k", 40, "--seeds", 2)
+    args = ("train", "-a", "gamps", "--env", "gridworld", "-n", 50, "-k", 1000, "--seeds", 2)  # runs of several chunks
     reference = tmp_path / "ref"
     assert gamps(reference, *args).wait(300) == 0
     home = tmp_path / "dask"
