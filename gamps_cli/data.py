@@ -93,10 +93,19 @@ class TrajectoryBatch:
         return pd.DataFrame(self.to_columns())
 
     def to_table(self) -> pa.Table:
-        """:meth:`to_frame` as a pyarrow Table (the same columns and types), for Parquet."""
+        """:meth:`to_frame` as a pyarrow Table (the same columns and types), for Parquet.
+
+        Built from the columns' buffers: ``pa.table`` / ``pa.array`` of numpy arrays import
+        pandas (0.25-0.35 s of every stage's start-up) to check for pandas objects."""
         import pyarrow as pa
 
-        return pa.table(self.to_columns())
+        def array(v: np.ndarray) -> pa.Array:
+            if v.dtype == np.bool_:
+                return pa.Array.from_buffers(pa.bool_(), len(v), [None, pa.py_buffer(np.packbits(v, bitorder="little"))])
+            return pa.Array.from_buffers(pa.from_numpy_dtype(v.dtype), len(v), [None, pa.py_buffer(np.ascontiguousarray(v))])
+
+        cols = self.to_columns()
+        return pa.Table.from_arrays([array(v) for v in cols.values()], names=list(cols))
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame, source: str = "dataset", *, bounds: EnvBounds | None = None) -> "TrajectoryBatch":
@@ -107,7 +116,7 @@ class TrajectoryBatch:
     def from_table(cls, table: pa.Table, source: str = "dataset", *, bounds: EnvBounds | None = None) -> "TrajectoryBatch":
         """Inverse of :meth:`to_table` (e.g. ``pyarrow.parquet.read_table``'s result):
         :meth:`from_columns` of the table's columns."""
-        return cls.from_columns({name: table.column(name).to_numpy() for name in table.column_names}, source,
+        return cls.from_columns({name: _column_values(table.column(name)) for name in table.column_names}, source,
                                 bounds=bounds)
 
     @classmethod
@@ -207,6 +216,23 @@ def check_content(df: Mapping[str, np.ndarray], traj: np.ndarray, t: np.ndarray,
             i = int(np.argmax(bad))
             k = int(np.argmax((v[i] < low) | (v[i] > high)))
             corrupt(f"{name} coordinate {k} = {v[i, k]:g}, outside {bounds.env_id}'s [{low[k]:g}, {high[k]:g}]", i)
+
+
+def _column_values(col) -> np.ndarray:
+    """A pyarrow column as numpy, read from its buffers (``to_numpy`` imports pandas). Null-free
+    fixed-width columns are read as they are; other columns (nulls, strings, ...) go through
+    ``to_numpy`` so that :meth:`TrajectoryBatch.from_columns` names what is wrong."""
+    import pyarrow as pa
+
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    n, off = len(arr), arr.offset
+    if arr.null_count == 0 and pa.types.is_boolean(arr.type):
+        bits = np.frombuffer(arr.buffers()[1], dtype=np.uint8) if n else np.zeros(0, np.uint8)
+        return np.unpackbits(bits, bitorder="little")[off:off + n].astype(bool)
+    if arr.null_count == 0 and (pa.types.is_integer(arr.type) or pa.types.is_floating(arr.type)):
+        dtype = arr.type.to_pandas_dtype()
+        return np.frombuffer(arr.buffers()[1], dtype=dtype)[off:off + n].copy() if n else np.zeros(0, dtype)
+    return arr.to_numpy(zero_copy_only=False)
 
 
 def _spread(cols: dict[str, np.ndarray], name: str, values: torch.Tensor) -> None:

@@ -250,10 +250,11 @@ def tiny_store(tmp_path_factory):
 @pytest.mark.parametrize("stage", ["collect", "fit-model", "evaluate-gradient", "train"])
 def test_computing_commands_load_no_compiler_stack(stage, tiny_store):
     """A gridworld collection, model fit, evaluation and a two-iteration training load
-    torch (with one thread) but not torch._dynamo, sympy or matplotlib."""
+    torch (with one thread) but not torch._dynamo, sympy or matplotlib; nor pandas
+    (datasets are Parquet through pyarrow alone) or scipy (the paper's Adam fit)."""
     got = tiny_store[2][stage]
     assert "torch" in got["modules"] and got["threads"] == 1
-    assert loaded(got["modules"], COMPILER) == [], stage
+    assert loaded(got["modules"], COMPILER + ("pandas", "scipy")) == [], stage
 
 
 READERS = {  # command -> what it may load of HEAVY
@@ -275,3 +276,22 @@ def test_commands_that_read_the_store_load_no_torch(args, tiny_store):
     assert code == 0, text
     assert heavy_in(got["modules"]) == sorted(set(heavy_in(got["modules"])) & set(READERS[args])), text[-2000:]
     assert "torch" not in heavy_in(got["modules"])
+
+
+def test_column_values_read_from_buffers_equal_to_numpy():
+    """data._column_values (pyarrow buffers, no pandas) equals pyarrow's to_numpy on chunked,
+    sliced and empty columns of every dtype a dataset holds; a column with nulls goes through
+    to_numpy (and from_columns then refuses it)."""
+    import numpy as np
+    import pyarrow as pa
+
+    from gamps_cli.data import _column_values
+
+    rng = np.random.default_rng(0)
+    for v in (rng.normal(size=37), rng.random(37) < 0.5, rng.integers(-9, 9, 37).astype(np.int32),
+              rng.integers(0, 9, 37).astype(np.int64), rng.normal(size=37).astype(np.float32)):
+        for col in (pa.chunked_array([pa.array(v[:5]), pa.array(v[5:])]), pa.array(v).slice(3, 20), pa.array(v[:0])):
+            got, want = _column_values(col), col.to_numpy() if isinstance(col, pa.ChunkedArray) else col.to_numpy(zero_copy_only=False)
+            assert got.dtype == want.dtype and np.array_equal(got, want)
+    with_null = _column_values(pa.chunked_array([pa.array([1.0, None, 3.0])]))
+    assert np.isnan(with_null[1])

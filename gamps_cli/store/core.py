@@ -500,7 +500,7 @@ class Store:
             row = self.get_dataset(row)
         data = self._checked_bytes(row.path, row.sha256, f"dataset {row.id}")
         try:
-            table = pq.read_table(pa.BufferReader(data))
+            table = pq.ParquetFile(pa.BufferReader(data)).read()  # not pq.read_table: its pyarrow.dataset imports pandas
         except (pa.ArrowException, OSError) as e:
             raise CorruptArtifactError(f"dataset {row.id} file {self.artifact_path(row.path)} is not readable Parquet ({e}): "
                                        "delete it and rerun the stage that made it") from None
