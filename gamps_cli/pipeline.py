@@ -172,6 +172,10 @@ def fit_models(
     return out
 
 
+OPTIMISERS = {"rectified-linear-gaussian": "newton", "swimmer-mlp-gaussian": "adam"}
+"""The optimiser of each model kind's fit, recorded in the model's config (issue 11's fits)."""
+
+
 @dataclass(frozen=True)
 class FitTask:
     home: str
@@ -190,8 +194,9 @@ def fit_task(t: FitTask) -> dict:
     w = transition_weights(t.weighting, policy, batch, domain.gamma, t.q)
     model = domain.make_model(t.settings)
     fit = model.fit(batch, w)
-    optimiser = (("em+slsqp" if model.fit_method == "exact" else "adam") if isinstance(model, GridworldEffectModel)
-                 else "adam+lbfgs")
+    optimiser = OPTIMISERS.get(model.kind, "adam")
+    if isinstance(model, GridworldEffectModel):
+        optimiser = "interior-point newton" if model.fit_method == "exact" else "adam"
     # the state as the store's bytes: tensors that share storage (views) keep sharing it on the way back
     return {"kind": model.kind, "state": model_bytes(model.state_dict()), "loss": fit.loss,
             "iterations": fit.iterations, "converged": fit.converged, "optimiser": optimiser}
