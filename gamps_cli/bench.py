@@ -637,7 +637,8 @@ def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
             add(key, label, "ms", it["ours_ms"]["total"], TARGETS[target], it["ratio"]["median"], "x numpy reference")
             if "cpu_ratio" in it:
                 rows[-1]["relative_cpu"] = it["cpu_ratio"]["median"]
-            add(f"{key}:reference", "  numpy reference of the same step", "ms", it["reference_ms"]["total"])
+            add(f"{key}:reference", f"  the numpy reference of the same step ({it.get('env', key.split('_')[-1])})", "ms",
+                it["reference_ms"]["total"])
     for key, label, env, target in (("figure2", "`figure2` grid (320 runs x 30 iterations, 2 workers, through the CLI)", "gridworld", "figure2_grid_s"),
                                     ("figure3_minigolf", "`figure3-minigolf` grid (40 runs x 30 iterations, 2 workers)", "minigolf", "figure3_minigolf_grid_s")):
         if key in results:
