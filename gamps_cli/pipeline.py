@@ -17,7 +17,6 @@ from gamps_cli.cluster import ArtifactFiles, Ref, map_ordered
 from gamps_cli.domains import Domain, check_positive, data_rng, get_domain
 from gamps_cli.errors import InvalidValueError, MismatchError
 from gamps_cli.train import iteration_generator
-from gamps_cli.domains.gridworld import GridworldEffectModel
 from gamps_cli.store import DatasetRow, EvaluationRow, ModelRow, Store, model_bytes
 from gamps_cli.weighting import check_weighting, transition_weights
 
@@ -195,7 +194,7 @@ def fit_task(t: FitTask) -> dict:
     model = domain.make_model(t.settings)
     fit = model.fit(batch, w)
     optimiser = OPTIMISERS.get(model.kind, "adam")
-    if isinstance(model, GridworldEffectModel):
+    if model.kind == "gridworld-effects":  # GridworldEffectModel (by kind: minigolf and swimmer stages import no gridworld)
         optimiser = "interior-point newton" if model.fit_method == "exact" else "adam"
     # the state as the store's bytes: tensors that share storage (views) keep sharing it on the way back
     return {"kind": model.kind, "state": model_bytes(model.state_dict()), "loss": fit.loss,
