@@ -144,9 +144,15 @@ class TabularSoftmaxPolicy(Policy):
         return lq_norm(self._score_rows(obs, act), q)
 
     def weighted_score_sum(self, obs: torch.Tensor, act: torch.Tensor, coeff: torch.Tensor) -> torch.Tensor:
-        rows = self._score_rows(obs, act).reshape(-1, self.n_actions) * coeff.reshape(-1, 1).to(DTYPE)
-        out = torch.zeros(self.n_states, self.n_actions, dtype=DTYPE)
-        out.index_add_(0, obs.reshape(-1).long(), rows)
+        """``sum_n c_n (onehot(a_n) - pi(. | s_n))`` in row ``s_n``, as ``C - pi * C.sum(-1)``
+        with ``C[s, a]`` the coefficients summed per (s, a) (one scalar index_add instead
+        of ``[n, A]`` rows: the same sum up to rounding, ~5x faster); 0 in fixed rows."""
+        key = obs.reshape(-1).long() * self.n_actions + act.reshape(-1).long()
+        C = torch.zeros(self.n_params, dtype=DTYPE).index_add_(0, key, coeff.reshape(-1).to(DTYPE))
+        C = C.reshape(self.n_states, self.n_actions)
+        out = C - self.probs() * C.sum(-1, keepdim=True)
+        if self.fixed is not None:
+            out = torch.where(self._fixed_rows[:, None], torch.zeros_like(out), out)
         return out.reshape(-1)
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:

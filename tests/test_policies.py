@@ -55,6 +55,25 @@ def test_weighted_score_sum_equals_dense(policy):
     torch.testing.assert_close(policy.weighted_score_sum(obs, act, c), c @ autograd_scores(policy, obs, act))
 
 
+def test_weighted_score_sum_with_fixed_rows_and_a_2d_batch_equals_a_plain_loop():
+    """Fixed rows contribute exactly 0; a padded [N, T] batch sums like its flat samples; the
+    plain loop adds c_n (onehot(a_n) - pi(. | s_n)) into row s_n, one sample at a time."""
+    g = torch.Generator().manual_seed(4)
+    pol = TabularSoftmaxPolicy(torch.randn(6, 4, generator=g, dtype=torch.float64), fixed=torch.tensor([-1, 2, -1, -1, 0, -1]))
+    obs, act = torch.randint(0, 6, (5, 7), generator=g), torch.randint(0, 4, (5, 7), generator=g)
+    c = torch.randn(5, 7, dtype=torch.float64, generator=g)
+    c[:, 5:] = 0.0  # padding: any state/action, coefficient 0
+    probs = pol.probs()
+    ref = torch.zeros(6, 4, dtype=torch.float64)
+    for s, a, cn in zip(obs.reshape(-1).tolist(), act.reshape(-1).tolist(), c.reshape(-1).tolist()):
+        if s in (1, 4):
+            continue
+        ref[s] += cn * (torch.nn.functional.one_hot(torch.tensor(a), 4).to(torch.float64) - probs[s])
+    got = pol.weighted_score_sum(obs, act, c)
+    torch.testing.assert_close(got, ref.reshape(-1), rtol=0, atol=1e-14)
+    assert bool((got.reshape(6, 4)[[1, 4]] == 0).all())
+
+
 def test_log_prob_independent_of_batch(policy):
     obs, act = data(30)
     full = policy.log_prob(obs, act)
