@@ -259,7 +259,7 @@ def test_computing_commands_load_no_compiler_stack(stage, tiny_store):
 
 READERS = {  # command -> what it may load of HEAVY
     ("ls", "runs"): (),
-    ("ls", "experiments"): ("pandas", "pyarrow"),
+    ("ls", "experiments"): (),
     ("report", "table1", "--experiment", "tiny-table1", "--format", "markdown"): ("pandas", "pyarrow"),
     ("report", "summary", "--bootstrap", "50"): ("pandas", "pyarrow", "scipy"),
     ("report", "curves", "--out", "figs"): ("pandas", "pyarrow", "matplotlib", "scipy"),

@@ -73,21 +73,19 @@ def experiment_rows(store, path=None) -> list[dict]:
     from collections import Counter
 
     from gamps_cli.config import load_experiments
-    from gamps_cli.report.sources import evaluations_frame, grid_coverage
+    from gamps_cli.report.coverage import evaluated_cells, grid_cells
 
     exps, default = load_experiments(path)
     under = Counter(r.experiment for r in store.runs())
     rows = []
     for name, exp in exps.items():
         if exp.algos:
-            cov = grid_coverage(store, exp)
-            kind, cells, seeds, done = "train", len(cov), exp.runs, int(cov["finished"].sum())
+            cov = grid_cells(store, exp)
+            kind, seeds, done = "train", exp.runs, sum(c["finished"] for c in cov)
+            cells = len({(c["algo"], c["n_trajectories"]) for c in cov})
         else:
-            ev = evaluations_frame(store, experiment=exp)
-            if not ev.empty:
-                ev = ev[ev["weighting"].isin(exp.weightings) & ((ev["weighting"] == "ml") | (ev["q"] == exp.q))]
             kind, cells, seeds = "models", len(exp.weightings), exp.runs
-            done = int(ev[["weighting", "seed"]].drop_duplicates().shape[0]) if not ev.empty else 0
+            done = evaluated_cells(store, exp)
         rows.append({"name": name, "default": name == default, "env": exp.env, "kind": kind,
                      "grid": f"{cells} x {seeds}", "cells": cells, "seeds": seeds, "done": done,
                      "runs": under.get(name, 0), "description": exp.description})

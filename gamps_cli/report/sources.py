@@ -144,13 +144,9 @@ def grid_coverage(store, experiment, *, algo=None, n=None, iterations=None, seed
     """Per (algo, N) cell of an experiment's training grid: ``seeds`` (the grid's seed
     count) and ``finished`` (how many of its (config, seed) cells have a finished latest
     run in the store)."""
-    grid = _experiment_grid(experiment, algo=algo, n=n, iterations=iterations, seeds=seeds)
-    latest = _latest_per_cell(store.runs())
-    rows = []
-    for cfg, seed in grid:
-        r = latest.get((cfg.hash(), seed))
-        rows.append({"algo": cfg.algo, "n_trajectories": cfg.n_trajectories,
-                     "finished": int(r is not None and r.status == "finished")})
+    from gamps_cli.report.coverage import grid_cells
+
+    rows = grid_cells(store, experiment, algo=algo, n=n, iterations=iterations, seeds=seeds)
     df = pd.DataFrame(rows, columns=["algo", "n_trajectories", "finished"])
     g = df.groupby(["algo", "n_trajectories"], sort=False)["finished"]
     return pd.DataFrame({"seeds": g.size(), "finished": g.sum()}).reset_index()

@@ -612,9 +612,13 @@ class Store:
             return s.scalars(sa.select(EvaluationRow).where(EvaluationRow.model_id == model_id)).first()
 
     def evaluations_frame(self) -> pd.DataFrame:
-        """One row per evaluation, joined with its model and dataset."""
+        """One row per evaluation, joined with its model and dataset (:meth:`evaluation_records`)."""
         import pandas as pd
 
+        return pd.DataFrame(self.evaluation_records())
+
+    def evaluation_records(self) -> list[dict[str, Any]]:
+        """One dict per evaluation, joined with its model and dataset (no pandas)."""
         q = (
             sa.select(EvaluationRow, ModelRow, DatasetRow)
             .join(ModelRow, EvaluationRow.model_id == ModelRow.id)
@@ -630,7 +634,7 @@ class Store:
                     "weighting": mo.weighting, "q": mo.q, "model_fit": mo.config.get("model_fit", "exact"),
                     "model_steps": mo.config.get("model_steps"), **ev.metrics,
                 })
-        return pd.DataFrame(rows)
+        return rows
 
     # -- runs -------------------------------------------------------------------
     def find_runs(self, config_hash: str, seed: int) -> list[RunRow]:
