@@ -203,23 +203,24 @@ class RectifiedLinearGaussianModel(TransitionModel):
         return obs.to(DTYPE)[..., 0] - torch.clamp(mu + torch.exp(ls) * noise, min=0.0)
 
     def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
+        """A pure function of the data, weights and warm start, bit for bit, whatever ran
+        before in the process (the allocator's history) and the inputs' memory alignment:
+        no BLAS contraction over the transitions and no LAPACK call on them (see
+        :class:`_WeightedGaussianNLL`, :func:`weighted_least_squares`, :func:`newton_fit`)."""
         m = batch.mask_NT
         obs, act = batch.obs_NT[m], batch.act_NT[m]
-        d = (obs - batch.next_obs_NT[m]).to(DTYPE)[..., 0]
-        w = weights_NT[m].to(DTYPE)
-        z = self.inputs(obs, act)
+        d = (obs - batch.next_obs_NT[m]).to(DTYPE)[..., 0].numpy()
+        w = weights_NT[m].to(DTYPE).numpy()
+        z = self.inputs(obs, act).numpy()
         if not self.fitted:
-            sw = w.sqrt()[:, None]
-            sol = torch.linalg.lstsq(z * sw, (d * sw[:, 0])[:, None]).solution[:, 0]
-            resid = d - z @ sol
-            var = float((w * resid**2).sum() / w.sum().clamp_min(1e-300))
-            self.V_mu = sol
+            sol, var = weighted_least_squares(z, d, w)
+            self.V_mu = torch.from_numpy(sol)
             self.V_logsig = torch.tensor([0.0, 0.0, 0.5 * math.log(max(var, 1e-8))], dtype=DTYPE)
-        nll = _WeightedGaussianNLL(z.numpy(), d.numpy(), w.numpy())
+        nll = _WeightedGaussianNLL(z, d, w)
         V0 = np.concatenate([self.V_mu.numpy(), self.V_logsig.numpy()])
         if not (np.isfinite(V0).all() and nll.in_box(V0)):  # a start outside the box: the constant model of the weighted data
             V0 = np.zeros(6)
-            V0[2] = float(nll.wp @ nll.dp) / max(nll.wsum_p, 1e-300) if nll.wsum_p > 0 else 0.0
+            V0[2] = float((nll.wp * nll.dp).sum()) / max(nll.wsum_p, 1e-300) if nll.wsum_p > 0 else 0.0
         V, f, iters, grad_max = newton_fit(nll, V0, max_iter=self.max_iter)
         self.V_mu, self.V_logsig = torch.from_numpy(V[:3].copy()), torch.from_numpy(V[3:].copy())
         self.fitted = True
@@ -238,6 +239,52 @@ LOG_2PI = math.log(2 * math.pi)
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = -100.0, 20.0
 
 
+def _affine(zT: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """``z . V`` per transition, written out (``zT``: ``[3, B]``): elementwise products and
+    sums, the same bits whatever the arrays' alignment (a BLAS ``z @ V`` may take another
+    kernel path, or split its sums over threads)."""
+    return zT[0] * V[0] + zT[1] * V[1] + zT[2] * V[2]
+
+
+def weighted_least_squares(z: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
+    """``argmin_V sum_i w_i (d_i - z_i . V)^2`` (``z`` ``[B, 3]``; the minimum-norm solution
+    where the weighted inputs have rank < 3) and the weighted residual variance.
+
+    Householder QR of ``sqrt(w) z`` written with numpy elementwise products and sums over
+    the transitions, then the 3 x 3 triangle's SVD (singular values below
+    ``eps max(B, 3)`` of the largest dropped, as LAPACK's least-squares drivers do). It
+    replaces ``torch.linalg.lstsq`` (driver gelsy), whose answer depended on what ran
+    before: torch passes gelsy an uninitialised pivot array (pytorch issues 71222, 187411),
+    and nonzero garbage there fixes columns of the pivoting."""
+    sw = np.sqrt(w)
+    cols = [np.ascontiguousarray(z[:, j] * sw) for j in range(3)] + [d * sw]
+    B = len(d)
+    R = np.zeros((3, 3))
+    c = np.zeros(3)
+    for j in range(min(B, 3)):
+        x = cols[j][j:]
+        norm = math.sqrt(float((x * x).sum()))
+        if norm > 0.0:
+            alpha = -math.copysign(norm, float(x[0]))
+            v = x.copy()
+            v[0] -= alpha
+            vv = float((v * v).sum())
+            for k in range(j + 1, 4):
+                y = cols[k][j:]
+                y -= v * (2.0 * float((v * y).sum()) / vv)
+            x[...] = 0.0
+            x[0] = alpha
+        R[j, j:] = [float(cols[k][j]) for k in range(j, 3)]
+        c[j] = float(cols[3][j])
+    U, S, Vt = (t.numpy() for t in torch.linalg.svd(torch.from_numpy(R)))
+    keep = S > (np.finfo(np.float64).eps * max(B, 3) * S[0] if S[0] > 0 else math.inf)
+    coef = (U[:, keep] * c[:, None]).sum(0) / S[keep]
+    sol = (Vt[keep] * coef[:, None]).sum(0) if keep.any() else np.zeros(3)
+    resid = d - _affine(np.ascontiguousarray(z.T), sol)
+    var = float((w * resid * resid).sum()) / max(float(w.sum()), 1e-300)
+    return np.ascontiguousarray(sol), var
+
+
 class _WeightedGaussianNLL:
     """``f(V) = -sum_i w_i log p(d_i | z_i; V)`` of the rectified linear-Gaussian model,
     ``V = [V_mu (3), V_logsig (3)]``, with its analytic gradient and Hessian, batched
@@ -250,69 +297,99 @@ class _WeightedGaussianNLL:
     exact zero travel costs ``-log Phi(t)``, ``t = -mu e^{-s}``, gradient ``lam (e^{-s}, t)``
     and Hessian ``lam (t + lam) grad_t grad_t^T - lam hess_t`` (``lam = phi(t) / Phi(t)``,
     ``grad_t = (-e^{-s}, -t)``, ``hess_t = [[0, e^{-s}], [e^{-s}, t]]``). The chain rule
-    through the affine maps gives the 6 x 6 Hessian as three weighted Gram matrices."""
+    through the affine maps gives the 6 x 6 Hessian as three weighted Gram matrices.
+
+    Every sum over the transitions is an elementwise product and a numpy ``sum`` (no BLAS
+    ``@``): the same bits whatever the arrays' memory alignment and the BLAS thread count.
+    The per-transition arrays are stored transition-last (``[3, B]``, ``[9, B]``)."""
 
     def __init__(self, z: np.ndarray, d: np.ndarray, w: np.ndarray) -> None:
         keep = w > 0
         z, d, w = z[keep], d[keep], w[keep]
         pos = d > 0
-        self.zp, self.dp, self.wp = z[pos], d[pos], w[pos]
-        self.z0, self.w0 = z[~pos], w[~pos]
-        self.z = z
+        self.dp, self.wp = np.ascontiguousarray(d[pos]), np.ascontiguousarray(w[pos])
+        self.w0 = np.ascontiguousarray(w[~pos])
+        self.zT = np.ascontiguousarray(z.T)  # [3, B]
+        self.zpT, self.z0T = np.ascontiguousarray(z[pos].T), np.ascontiguousarray(z[~pos].T)
         self.wsum_p = float(self.wp.sum())
-        self.zw_p = self.zp * self.wp[:, None]  # [B, 3]: w z
-        self.zzw_p = (self.zw_p[:, :, None] * self.zp[:, None, :]).reshape(-1, 9)  # [B, 9]: w z z^T
-        self.zw_0 = self.z0 * self.w0[:, None]
-        self.zzw_0 = (self.zw_0[:, :, None] * self.z0[:, None, :]).reshape(-1, 9)
+        self.zwT_p = self.zpT * self.wp  # [3, B]: w z
+        self.zzwT_p = (self.zwT_p[:, None, :] * self.zpT[None, :, :]).reshape(9, -1)  # [9, B]: w z z^T
+        self.zwT_0 = self.z0T * self.w0
+        self.zzwT_0 = (self.zwT_0[:, None, :] * self.z0T[None, :, :]).reshape(9, -1)
 
     def _mass(self, mu0, s0):
-        """``-log Phi(t)`` and ``lam(t)`` of the zero-travel transitions (torch's log_ndtr: numpy has none)."""
+        """``-log Phi(t)`` and ``lam(t)`` of the zero-travel transitions (torch's log_ndtr:
+        numpy has none; on a fresh torch copy, 64-byte aligned like every torch allocation)."""
         t = -mu0 * np.exp(-s0)
-        log_cdf = torch.special.log_ndtr(torch.from_numpy(t)).numpy()
+        log_cdf = torch.special.log_ndtr(torch.tensor(t)).numpy()
         lam = np.exp(-0.5 * t * t - 0.5 * LOG_2PI - log_cdf)
         return t, log_cdf, lam
 
     def in_box(self, V: np.ndarray) -> bool:
         """``log sigma`` within ``[LOG_SIGMA_MIN, LOG_SIGMA_MAX]`` at every weighted transition."""
-        s = self.z @ V[3:]
+        s = _affine(self.zT, V[3:])
         return bool(s.size == 0 or (s.min() >= LOG_SIGMA_MIN and s.max() <= LOG_SIGMA_MAX))
 
     def value(self, V: np.ndarray) -> float:
-        s = self.zp @ V[3:]
-        r = self.dp - self.zp @ V[:3]
-        f = float(self.wp @ (0.5 * r * r * np.exp(-2.0 * s) + s)) + 0.5 * LOG_2PI * self.wsum_p
+        s = _affine(self.zpT, V[3:])
+        r = self.dp - _affine(self.zpT, V[:3])
+        f = float((self.wp * (0.5 * r * r * np.exp(-2.0 * s) + s)).sum()) + 0.5 * LOG_2PI * self.wsum_p
         if self.w0.size:
-            _, log_cdf, _ = self._mass(self.z0 @ V[:3], self.z0 @ V[3:])
-            f -= float(self.w0 @ log_cdf)
+            _, log_cdf, _ = self._mass(_affine(self.z0T, V[:3]), _affine(self.z0T, V[3:]))
+            f -= float((self.w0 * log_cdf).sum())
         return f
 
     def derivatives(self, V: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``(f, gradient [6], Hessian [6, 6])``: per-transition coefficients in ``(mu, s)``,
-        then one product with ``w z`` (gradient) and one with ``w z z^T`` (the three
+        then their weighted sums with ``w z`` (gradient) and ``w z z^T`` (the three
         Hessian blocks)."""
-        zp, wp = self.zp, self.wp
-        s = zp @ V[3:]
-        r = self.dp - zp @ V[:3]
+        zpT, wp = self.zpT, self.wp
+        s = _affine(zpT, V[3:])
+        r = self.dp - _affine(zpT, V[:3])
         q = np.exp(-2.0 * s)
         rq = r * q
         r2q = r * rq
-        f = float(wp @ (0.5 * r2q + s)) + 0.5 * LOG_2PI * self.wsum_p
-        g = (np.stack([-rq, 1.0 - r2q]) @ self.zw_p).reshape(6)
-        blocks = np.stack([q, 2.0 * rq, 2.0 * r2q]) @ self.zzw_p  # [3, 9]: (mu, mu), (mu, s), (s, s)
+        f = float((wp * (0.5 * r2q + s)).sum()) + 0.5 * LOG_2PI * self.wsum_p
+        g = (np.stack([-rq, 1.0 - r2q])[:, None, :] * self.zwT_p).sum(-1).reshape(6)
+        blocks = (np.stack([q, 2.0 * rq, 2.0 * r2q])[:, None, :] * self.zzwT_p).sum(-1)  # [3, 9]: (mu, mu), (mu, s), (s, s)
         if self.w0.size:
-            s0 = self.z0 @ V[3:]
-            t, log_cdf, lam = self._mass(self.z0 @ V[:3], s0)
+            s0 = _affine(self.z0T, V[3:])
+            t, log_cdf, lam = self._mass(_affine(self.z0T, V[:3]), s0)
             e = np.exp(-s0)
-            f -= float(self.w0 @ log_cdf)
-            g += (np.stack([lam * e, lam * t]) @ self.zw_0).reshape(6)
+            f -= float((self.w0 * log_cdf).sum())
+            g += (np.stack([lam * e, lam * t])[:, None, :] * self.zwT_0).sum(-1).reshape(6)
             c = lam * (t + lam)
-            blocks += np.stack([c * e * e, c * e * t - lam * e, c * t * t - lam * t]) @ self.zzw_0
+            blocks += (np.stack([c * e * e, c * e * t - lam * e, c * t * t - lam * t])[:, None, :] * self.zzwT_0).sum(-1)
         H = np.empty((6, 6))
         H[:3, :3] = blocks[0].reshape(3, 3)
         H[:3, 3:] = blocks[1].reshape(3, 3)
         H[3:, :3] = H[:3, 3:].T
         H[3:, 3:] = blocks[2].reshape(3, 3)
         return f, g, H
+
+
+def cholesky_solve(A: list[list[float]], b: list[float]) -> list[float] | None:
+    """``A^{-1} b`` by Cholesky for a small symmetric ``A`` (lists of Python floats: a fixed
+    order of IEEE operations, no library), ``None`` where ``A`` is not positive definite
+    to rounding (a pivot not > 0, or NaN: where ``np.linalg.cholesky`` raises)."""
+    n = len(b)
+    L = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        Lj = L[j]
+        piv = A[j][j] - math.fsum(Lj[k] * Lj[k] for k in range(j)) if j else A[j][j]
+        if not piv > 0.0:
+            return None
+        Lj[j] = ljj = math.sqrt(piv)
+        for i in range(j + 1, n):
+            Li = L[i]
+            L[i][j] = (A[i][j] - math.fsum(Li[k] * Lj[k] for k in range(j))) / ljj
+    y = [0.0] * n
+    for i in range(n):
+        y[i] = (b[i] - math.fsum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [0.0] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - math.fsum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return x
 
 
 def newton_fit(nll: _WeightedGaussianNLL, V0: np.ndarray, *, max_iter: int = 100, gtol: float = 1e-12):
@@ -328,7 +405,8 @@ def newton_fit(nll: _WeightedGaussianNLL, V0: np.ndarray, *, max_iter: int = 100
     fixed by its data. Stops at a gradient below ``gtol``, or when the accepted step
     lowers f by less than 1e-15 relative (machine precision: with weights spanning 1e-30
     to 1 the gradient's rounding floor can be 1e-9), or when no step lowers f, or after
-    ``max_iter`` iterations (where the likelihood is unbounded, against the box)."""
+    ``max_iter`` iterations (where the likelihood is unbounded, against the box). The
+    6 x 6 solves are :func:`cholesky_solve` (no LAPACK: the same bits everywhere)."""
     V = np.array(V0, dtype=np.float64)
     f, g, H = nll.derivatives(V)
     lam, it = 0.0, 0
@@ -337,16 +415,18 @@ def newton_fit(nll: _WeightedGaussianNLL, V0: np.ndarray, *, max_iter: int = 100
             it -= 1
             break
         diag = np.abs(np.diag(H))
-        scale = np.maximum(diag, 1e-12 * max(1.0, float(diag.max())))
+        scale = np.maximum(diag, 1e-12 * max(1.0, float(diag.max()))).tolist()
+        Hl, neg_g = H.tolist(), (-g).tolist()
         accepted = False
         while lam <= 1e30:
-            try:
-                L = np.linalg.cholesky(H + lam * np.diag(scale))
-            except np.linalg.LinAlgError:
+            A = [row[:] for row in Hl]
+            for i in range(6):
+                A[i][i] += lam * scale[i]
+            step = cholesky_solve(A, neg_g)
+            if step is None:
                 lam = max(1e-8, 10.0 * lam)
                 continue
-            step = -np.linalg.solve(L.T, np.linalg.solve(L, g))
-            V_new = V + step
+            V_new = V + np.array(step)
             f_new = nll.value(V_new) if nll.in_box(V_new) else math.inf
             if f_new <= f:
                 accepted = True
