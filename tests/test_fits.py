@@ -10,6 +10,9 @@
   on collected datasets of both layouts and on adversarial weights.
 - Gridworld ``fit="adam"`` (the paper's 500 steps): against ``torch.optim.Adam`` on the
   unpooled autograd NLL, on adversarial weights too.
+- Determinism (all three fits): the same inputs at 8 memory alignments, after the
+  allocator was dirtied in 8 ways, give the same bits; minigolf's least-squares start and
+  6 x 6 solves against numpy's LAPACK.
 
 "Reaches the old optimum" means: the new fit's objective is at least as good as the old
 fit's, up to 1e-8.
@@ -30,7 +33,8 @@ from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.domains.gridworld import GridworldEffectModel, adam_effect_fit, adam_logit_bound, simplex_argmax
 from gamps_cli.domains.minigolf import (LOG_SIGMA_MAX, LOG_SIGMA_MIN, RectifiedLinearGaussianModel,
-                                        _WeightedGaussianNLL)
+                                        _WeightedGaussianNLL, cholesky_solve, newton_fit,
+                                        weighted_least_squares)
 from gamps_cli.weighting import transition_weights
 
 F64 = torch.float64
@@ -569,3 +573,187 @@ print(sorted(k for k in sys.modules if k.split(".")[0] == "scipy"))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+# ====================================================================== determinism
+# "Same seed, same results whatever the workers or executor": a fit is a pure function of
+# its inputs, bit for bit, whatever their memory alignment and whatever ran before it in
+# the process (the allocator's history: dirty memory). Minigolf's first fit failed this
+# before (torch.linalg.lstsq's gelsy read an uninitialised pivot array: 2 to 4 distinct
+# results over these 8 fits).
+OFFSETS = range(8)
+
+
+def at_offset(x: np.ndarray, off: int) -> np.ndarray:
+    """``x`` copied into a 64-byte aligned buffer, ``8 * off`` bytes in."""
+    x = np.asarray(x)
+    raw = np.empty(x.nbytes + 128, dtype=np.uint8)
+    start = -raw.ctypes.data % 64 + 8 * off
+    view = raw[start:start + x.nbytes].view(x.dtype).reshape(x.shape)
+    view[...] = x
+    assert (view.ctypes.data - 8 * off) % 64 == 0
+    return view
+
+
+def batch_at_offset(batch: TrajectoryBatch, off: int) -> TrajectoryBatch:
+    import dataclasses
+
+    return TrajectoryBatch(**{f.name: torch.from_numpy(at_offset(getattr(batch, f.name).numpy(), off))
+                              for f in dataclasses.fields(batch)})
+
+
+def dirty_allocator(i: int) -> None:
+    """Allocate and free odd-sized torch and numpy arrays of nonzero garbage (what a
+    previous stage leaves behind in the allocator)."""
+    junk = [torch.full((k,), 7 * i + k, dtype=dt) for k in range(1, 40, 3) for dt in (torch.int32, torch.int64, F64)]
+    junk += [np.full(2 * k + i, -1 - i, dtype=np.int64) for k in range(1, 30)]
+    junk += [torch.randn(5 + 3 * i, 3, dtype=F64) @ torch.randn(3, 7, dtype=F64)]
+    del junk
+
+
+def fit_bits(model, batch, weights: list[torch.Tensor]) -> tuple:
+    """The losses, iteration counts and state after fitting ``weights`` in sequence (a
+    first fit, then warm starts), as exact bits."""
+    out = []
+    for w in weights:
+        res = model.fit(batch, w)
+        out.append((np.float64(res.loss).tobytes(), res.iterations, res.converged, repr(model.state_dict())))
+    return tuple(out)
+
+
+def det_weights(D, pb, batch):
+    moved = moved_policy(pb, 5)
+    return [transition_weights(k, p, batch, D.gamma, 2.0) for k, p in (("ml", pb), ("gamps", pb), ("gamps", moved))]
+
+
+@pytest.mark.parametrize("env,fit", [("minigolf", None), ("gridworld", "adam"), ("gridworld-v0", "exact")])
+def test_fits_are_bit_identical_at_every_alignment_and_allocator_state(env, fit):
+    """Each field of the batch and the weights at 8 alignments (as torch tensors over
+    numpy views, what a Parquet load hands the fit), the allocator dirtied before each:
+    a fresh model fitted through the same weight sequence gives the same bits each time
+    (minigolf: every offset three times)."""
+    D = get_domain(env)
+    pb = D.behaviour_policy(0)
+    batch = D.collect(pb, 50 if env == "minigolf" else 200, data_rng(3, "train"))
+    weights = det_weights(D, pb, batch)
+    settings = {} if fit is None else {"model_fit": fit}
+    seen = set()
+    for rep in range(3 if env == "minigolf" else 1):
+        for off in OFFSETS:
+            dirty_allocator(off + 8 * rep)
+            b = batch_at_offset(batch, off)
+            ws = [torch.from_numpy(at_offset(w.numpy(), (off + 3) % 8)) for w in weights]
+            seen.add(fit_bits(D.make_model(settings), b, ws))
+    assert len(seen) == 1, f"{len(seen)} distinct results"
+
+
+def test_minigolf_newton_is_bit_identical_at_every_alignment(mg_batches):
+    """:func:`newton_fit` on the NLL of the same arrays at 8 alignments (derivatives,
+    values and the solves), from the same start."""
+    pb, batches = mg_batches
+    x, a, d, w = mg_arrays(batches[1], transition_weights("gamps", pb, batches[1], MG.gamma, 2.0))
+    z = np.stack([x, a, np.ones_like(x)], -1)
+    V0 = np.array([0.0, 1.0, 0.0, 0.0, 0.0, -1.0])
+    seen = set()
+    for off in OFFSETS:
+        dirty_allocator(off)
+        nll = _WeightedGaussianNLL(at_offset(z, off), at_offset(d, (off + 1) % 8), at_offset(w, (off + 5) % 8))
+        V, f, it, gmax = newton_fit(nll, at_offset(V0, off))
+        fd, g, H = nll.derivatives(at_offset(V0, (off + 2) % 8))
+        seen.add((V.tobytes(), f, it, gmax, fd, g.tobytes(), H.tobytes()))
+    assert len(seen) == 1
+
+
+def test_gridworld_fits_are_bit_identical_at_every_alignment(gw_batches):
+    """:func:`adam_effect_fit` (500 steps) and :func:`simplex_argmax` on the pooled groups
+    at 8 alignments."""
+    D, pb, batches = gw_batches["gridworld"]
+    w = transition_weights("gamps", pb, batches[0], D.gamma, 2.0)
+    gw_, ga, gc = GridworldEffectModel(layout=D.layout, fit="adam").pooled(batches[0], w)
+    args = (gw_.numpy(), ga.numpy(), gc.numpy().astype(float))
+    seen_adam, seen_exact = set(), set()
+    for off in OFFSETS:
+        dirty_allocator(off)
+        moved = [at_offset(x, (off + i) % 8) for i, x in enumerate(args)]
+        W, gmax = adam_effect_fit(*moved, steps=500, lr=0.01)
+        seen_adam.add((W.tobytes(), gmax))
+        seen_exact.add(tuple(x.tobytes() for x in simplex_argmax(*moved)))
+    assert len(seen_adam) == 1 and len(seen_exact) == 1
+
+
+def test_a_fit_is_the_same_after_other_work_in_the_process():
+    """The scenario of the bug report, in process: a minigolf first fit (and a warm start),
+    then gridworld collection and fits, odd-sized allocations and minigolf's own
+    rollouts, then the same fits with fresh models: the same bits (10 rounds)."""
+    D = get_domain("minigolf")
+    pb = D.behaviour_policy(0)
+    batch = D.collect(pb, 10, data_rng(1, "train"))
+    weights = [transition_weights(k, pb, batch, D.gamma, 2.0) for k in ("ml", "gamps")]
+    first = fit_bits(D.make_model(), batch, weights)
+    G = get_domain("gridworld")
+    gpb = G.behaviour_policy(0)
+    for i in range(10):
+        gb = G.collect(gpb, 30, data_rng(i, "train"))
+        G.make_model().fit(gb, transition_weights("gamps", gpb, gb, G.gamma))
+        dirty_allocator(i)
+        model = D.make_model()
+        model.fit(batch, weights[0])
+        D.q_values(pb, model, batch, torch.Generator().manual_seed(i), {"rollouts": 2, "rollout_horizon": 5})
+        assert fit_bits(D.make_model(), batch, weights) == first, i
+
+
+def test_minigolf_first_fit_is_the_same_40_times(mg_batches):
+    """First fits (from the weighted least-squares start) of the same data, 40 times with
+    the allocator dirtied in between: one result (before the fix, gelsy's uninitialised
+    pivots gave several over 40 fits, at every run of this test)."""
+    pb, batches = mg_batches
+    w = transition_weights("gamps", pb, batches[2], MG.gamma, 2.0)
+    seen = set()
+    for i in range(40):
+        dirty_allocator(i)
+        seen.add(fit_bits(RectifiedLinearGaussianModel(), batches[2], [w]))
+    assert len(seen) == 1, f"{len(seen)} distinct results"
+
+
+@pytest.mark.parametrize("kind", ["collected", "weights spanning 1e-30..1", "two nonzero weights", "one transition",
+                                  "collinear inputs"])
+def test_weighted_least_squares_equals_numpy_lstsq(mg_batches, kind):
+    """The first fit's start (hand-written Householder QR) against numpy's LAPACK
+    ``lstsq`` (gelsd) on ``sqrt(w) z``, minimum-norm where the rank is below 3, and the
+    residual variance against its formula."""
+    pb, batches = mg_batches
+    x, a, d, w = mg_arrays(batches[0], transition_weights("ml", pb, batches[0], MG.gamma))
+    if kind == "weights spanning 1e-30..1":
+        w = adversarial_weights(len(w), "log-uniform 1e-30..1", 2)
+    elif kind == "two nonzero weights":
+        w = np.zeros(len(w))
+        w[[3, 17]] = [0.3, 0.7]
+    elif kind == "one transition":
+        x, a, d, w = x[:1], a[:1], d[:1], np.ones(1)
+    elif kind == "collinear inputs":
+        a = 0.5 * x + 0.1
+    z = np.stack([x, a, np.ones_like(x)], -1)
+    sol, var = weighted_least_squares(z, d, w)
+    sw = np.sqrt(w)
+    ref = np.linalg.lstsq(z * sw[:, None], d * sw, rcond=None)[0]
+    np.testing.assert_allclose(sol, ref, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(ref).max()))
+    resid = d - z @ ref
+    assert var == pytest.approx(float(w @ resid**2) / w.sum(), rel=1e-8, abs=1e-20)
+
+
+def test_cholesky_solve_equals_numpy_and_refuses_indefinite_matrices():
+    """The Newton step's 6 x 6 solve against ``np.linalg.solve``; ``None`` where
+    ``np.linalg.cholesky`` raises (indefinite, singular) and on NaN (where OpenBLAS's
+    returns NaN factors: the step is then refused either way)."""
+    rng = np.random.default_rng(0)
+    for scale in (1.0, 1e-8, 1e6):
+        B = rng.standard_normal((6, 6))
+        A = scale * (B @ B.T + 0.1 * np.eye(6))
+        b = rng.standard_normal(6)
+        x = cholesky_solve(A.tolist(), b.tolist())
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-9)
+    for A in (np.diag([1.0, 2.0, -1.0, 1.0, 1.0, 1.0]), np.diag([1.0, 0.0, 1.0, 1.0, 1.0, 1.0]), np.ones((6, 6))):
+        with pytest.raises(np.linalg.LinAlgError):
+            np.linalg.cholesky(A)
+        assert cholesky_solve(A.tolist(), [1.0] * 6) is None
+    assert cholesky_solve(np.full((6, 6), np.nan).tolist(), [1.0] * 6) is None
