@@ -80,23 +80,13 @@ def sweep(home: Path, specs, **kw) -> Store:
 
 
 def assert_same(a: Store, b: Store) -> None:
-    """Every stored number equal bit for bit (no tolerance), and every checkpoint byte;
-    minigolf's model-based runs to 1e-12 (see ``MINIGOLF_FIT``)."""
+    """Every stored number equal bit for bit (no tolerance), and every checkpoint byte
+    (minigolf's model-based runs too: its fit is a pure function of its inputs)."""
     fa, fb = frame(a), frame(b)
-    golf = {r.id for r in a.runs() if "Minigolf" in r.env_id and r.algo in ("gamps", "ml")}
-    exact = ~fa["run_id"].isin(golf)
-    pd.testing.assert_frame_equal(fa[exact], fb[exact], check_exact=True)
-    pd.testing.assert_frame_equal(fa[~exact], fb[~exact], check_exact=False, rtol=1e-12, atol=0)
-    ca, cb = checkpoints(a), checkpoints(b)
-    assert {i: c for i, c in ca.items() if i not in golf} == {i: c for i, c in cb.items() if i not in golf}
+    pd.testing.assert_frame_equal(fa, fb, check_exact=True)
+    assert checkpoints(a) == checkpoints(b)
     assert [(r.status, r.reason, r.iterations_done) for r in a.runs()] == \
         [(r.status, r.reason, r.iterations_done) for r in b.runs()]
-
-
-MINIGOLF_FIT = """Minigolf's Newton model fit (domains/minigolf.py) differs in the last bit with
-what ran before it in the same process (numpy reductions whose rounding depends on the
-memory alignment of their input), whatever the executor: its runs and fits are compared
-to 1e-12 here, everything else bit for bit."""
 
 
 def cli(home: Path, *args):
@@ -253,6 +243,7 @@ def stage_rows(home: Path, *extra) -> dict[str, list[dict]]:
     out["evaluate"] = ok_json(cli(home, "evaluate-gradient", "--format", "json", *extra))
     out["golf"] = ok_json(cli(home, "collect", "minigolf", "--n", 10, "--seeds", 2, "--validation", 10, "--format",
                               "json", *extra))
+    out["golf_fit"] = ok_json(cli(home, "fit-model", "--env", "minigolf", "--weighting", "ml", "--format", "json", *extra))
     return out
 
 
@@ -262,14 +253,13 @@ def files_of(home: Path) -> dict[str, bytes]:
 
 def test_stages_on_dask_give_the_rows_and_files_of_local(cluster, tmp_path):
     """collect, fit-model and evaluate-gradient with --executor dask --scheduler: the same
-    printed rows (ids, fit losses, every metric), the same dataset and model files, byte
-    for byte, and a second call makes nothing new."""
+    printed rows (ids, fit losses, every metric), the same dataset and model files (the
+    gridworld's and minigolf's), byte for byte, and a second call makes nothing new."""
     address, _ = cluster
     local = stage_rows(tmp_path / "local")
     dask = stage_rows(tmp_path / "dask", "--executor", "dask", "--scheduler", address)
     assert dask == local
     assert len(local["fit"]) == 3 and len(local["evaluate"]) == 3 and all(m["created"] for m in local["evaluate"])
-    # (minigolf's fit is left out: MINIGOLF_FIT)
     assert files_of(tmp_path / "dask") == files_of(tmp_path / "local")
     again = ok_json(cli(tmp_path / "dask", "fit-model", "--env", "gridworld", "--weighting", "gamps", "--format", "json",
                         "--executor", "dask", "--scheduler", address))
