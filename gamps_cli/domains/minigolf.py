@@ -256,26 +256,22 @@ def weighted_least_squares(z: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple
     replaces ``torch.linalg.lstsq`` (driver gelsy), whose answer depended on what ran
     before: torch passes gelsy an uninitialised pivot array (pytorch issues 71222, 187411),
     and nonzero garbage there fixes columns of the pivoting."""
-    sw = np.sqrt(w)
-    cols = [np.ascontiguousarray(z[:, j] * sw) for j in range(3)] + [d * sw]
     B = len(d)
+    Y = np.vstack([z.T, d]) * np.sqrt(w)  # [4, B]: the weighted inputs, then the weighted targets
     R = np.zeros((3, 3))
     c = np.zeros(3)
     for j in range(min(B, 3)):
-        x = cols[j][j:]
+        x = Y[j, j:]
         norm = math.sqrt(float((x * x).sum()))
-        if norm > 0.0:
+        if norm > 0.0:  # the reflection of x onto alpha e_1, applied to the later columns and the targets
             alpha = -math.copysign(norm, float(x[0]))
             v = x.copy()
             v[0] -= alpha
-            vv = float((v * v).sum())
-            for k in range(j + 1, 4):
-                y = cols[k][j:]
-                y -= v * (2.0 * float((v * y).sum()) / vv)
-            x[...] = 0.0
+            rest = Y[j + 1:, j:]
+            rest -= ((rest * v).sum(-1) * (2.0 / float((v * v).sum())))[:, None] * v
             x[0] = alpha
-        R[j, j:] = [float(cols[k][j]) for k in range(j, 3)]
-        c[j] = float(cols[3][j])
+        R[j, j:] = Y[j:3, j]
+        c[j] = Y[3, j]
     U, S, Vt = (t.numpy() for t in torch.linalg.svd(torch.from_numpy(R)))
     keep = S > (np.finfo(np.float64).eps * max(B, 3) * S[0] if S[0] > 0 else math.inf)
     coef = (U[:, keep] * c[:, None]).sum(0) / S[keep]
@@ -301,21 +297,28 @@ class _WeightedGaussianNLL:
 
     Every sum over the transitions is an elementwise product and a numpy ``sum`` (no BLAS
     ``@``): the same bits whatever the arrays' memory alignment and the BLAS thread count.
-    The per-transition arrays are stored transition-last (``[3, B]``, ``[9, B]``)."""
+    The per-transition arrays are stored transition-last (``[3, B]``, ``[6, B]``), the
+    travels > 0 first."""
 
     def __init__(self, z: np.ndarray, d: np.ndarray, w: np.ndarray) -> None:
         keep = w > 0
         z, d, w = z[keep], d[keep], w[keep]
         pos = d > 0
-        self.dp, self.wp = np.ascontiguousarray(d[pos]), np.ascontiguousarray(w[pos])
-        self.w0 = np.ascontiguousarray(w[~pos])
-        self.zT = np.ascontiguousarray(z.T)  # [3, B]
-        self.zpT, self.z0T = np.ascontiguousarray(z[pos].T), np.ascontiguousarray(z[~pos].T)
+        order = np.concatenate([np.flatnonzero(pos), np.flatnonzero(~pos)])  # travels > 0 first
+        self.n_p = n_p = int(pos.sum())
+        self.zT = np.ascontiguousarray(z[order].T)  # [3, B]
+        self.dp, self.wp, self.w0 = d[order[:n_p]], w[order[:n_p]], w[order[n_p:]]
         self.wsum_p = float(self.wp.sum())
-        self.zwT_p = self.zpT * self.wp  # [3, B]: w z
-        self.zzwT_p = (self.zwT_p[:, None, :] * self.zpT[None, :, :]).reshape(9, -1)  # [9, B]: w z z^T
-        self.zwT_0 = self.z0T * self.w0
-        self.zzwT_0 = (self.zwT_0[:, None, :] * self.z0T[None, :, :]).reshape(9, -1)
+        zw = self.zT * w[order]  # [3, B]: w z
+        zzw = zw[PAIR_I] * self.zT[PAIR_J]  # [6, B]: the distinct entries of w z z^T
+        self.zwT_p, self.zwT_0 = zw[:, :n_p], zw[:, n_p:]
+        self.zzwT_p, self.zzwT_0 = zzw[:, :n_p], zzw[:, n_p:]
+
+    def _mu_s(self, V: np.ndarray) -> np.ndarray:
+        """``[mu; log sigma]`` at every transition, ``[2, B]`` (travels > 0 first)."""
+        V2 = V.reshape(2, 3, 1)
+        zT = self.zT
+        return zT[0] * V2[:, 0] + zT[1] * V2[:, 1] + zT[2] * V2[:, 2]
 
     def _mass(self, mu0, s0):
         """``-log Phi(t)`` and ``lam(t)`` of the zero-travel transitions (torch's log_ndtr:
@@ -325,47 +328,63 @@ class _WeightedGaussianNLL:
         lam = np.exp(-0.5 * t * t - 0.5 * LOG_2PI - log_cdf)
         return t, log_cdf, lam
 
-    def in_box(self, V: np.ndarray) -> bool:
-        """``log sigma`` within ``[LOG_SIGMA_MIN, LOG_SIGMA_MAX]`` at every weighted transition."""
-        s = _affine(self.zT, V[3:])
+    @staticmethod
+    def _within(s: np.ndarray) -> bool:
         return bool(s.size == 0 or (s.min() >= LOG_SIGMA_MIN and s.max() <= LOG_SIGMA_MAX))
 
-    def value(self, V: np.ndarray) -> float:
-        s = _affine(self.zpT, V[3:])
-        r = self.dp - _affine(self.zpT, V[:3])
+    def in_box(self, V: np.ndarray) -> bool:
+        """``log sigma`` within ``[LOG_SIGMA_MIN, LOG_SIGMA_MAX]`` at every weighted transition."""
+        return self._within(_affine(self.zT, V[3:]))
+
+    def _value(self, mu_s: np.ndarray) -> float:
+        n_p = self.n_p
+        s = mu_s[1, :n_p]
+        r = self.dp - mu_s[0, :n_p]
         f = float((self.wp * (0.5 * r * r * np.exp(-2.0 * s) + s)).sum()) + 0.5 * LOG_2PI * self.wsum_p
         if self.w0.size:
-            _, log_cdf, _ = self._mass(_affine(self.z0T, V[:3]), _affine(self.z0T, V[3:]))
+            _, log_cdf, _ = self._mass(mu_s[0, n_p:], mu_s[1, n_p:])
             f -= float((self.w0 * log_cdf).sum())
         return f
+
+    def value(self, V: np.ndarray) -> float:
+        return self._value(self._mu_s(V))
+
+    def boxed_value(self, V: np.ndarray) -> float:
+        """:meth:`value`, or ``inf`` outside the box (:meth:`in_box`)."""
+        mu_s = self._mu_s(V)
+        return self._value(mu_s) if self._within(mu_s[1]) else math.inf
 
     def derivatives(self, V: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``(f, gradient [6], Hessian [6, 6])``: per-transition coefficients in ``(mu, s)``,
         then their weighted sums with ``w z`` (gradient) and ``w z z^T`` (the three
-        Hessian blocks)."""
-        zpT, wp = self.zpT, self.wp
-        s = _affine(zpT, V[3:])
-        r = self.dp - _affine(zpT, V[:3])
+        Hessian blocks, each symmetric: 6 distinct entries)."""
+        n_p = self.n_p
+        mu_s = self._mu_s(V)
+        s = mu_s[1, :n_p]
+        r = self.dp - mu_s[0, :n_p]
         q = np.exp(-2.0 * s)
         rq = r * q
         r2q = r * rq
-        f = float((wp * (0.5 * r2q + s)).sum()) + 0.5 * LOG_2PI * self.wsum_p
-        g = (np.stack([-rq, 1.0 - r2q])[:, None, :] * self.zwT_p).sum(-1).reshape(6)
-        blocks = (np.stack([q, 2.0 * rq, 2.0 * r2q])[:, None, :] * self.zzwT_p).sum(-1)  # [3, 9]: (mu, mu), (mu, s), (s, s)
+        f = float((self.wp * (0.5 * r2q + s)).sum()) + 0.5 * LOG_2PI * self.wsum_p
+        g = (np.stack([-rq, 1.0 - r2q])[:, None, :] * self.zwT_p).sum(-1)  # [2, 3]: (mu, s)
+        blocks = (np.stack([q, 2.0 * rq, 2.0 * r2q])[:, None, :] * self.zzwT_p).sum(-1)  # [3, 6]: (mu, mu), (mu, s), (s, s)
         if self.w0.size:
-            s0 = _affine(self.z0T, V[3:])
-            t, log_cdf, lam = self._mass(_affine(self.z0T, V[:3]), s0)
+            mu0, s0 = mu_s[0, n_p:], mu_s[1, n_p:]
+            t, log_cdf, lam = self._mass(mu0, s0)
             e = np.exp(-s0)
             f -= float((self.w0 * log_cdf).sum())
-            g += (np.stack([lam * e, lam * t])[:, None, :] * self.zwT_0).sum(-1).reshape(6)
+            g += (np.stack([lam * e, lam * t])[:, None, :] * self.zwT_0).sum(-1)
             c = lam * (t + lam)
             blocks += (np.stack([c * e * e, c * e * t - lam * e, c * t * t - lam * t])[:, None, :] * self.zzwT_0).sum(-1)
-        H = np.empty((6, 6))
-        H[:3, :3] = blocks[0].reshape(3, 3)
-        H[:3, 3:] = blocks[1].reshape(3, 3)
-        H[3:, :3] = H[:3, 3:].T
-        H[3:, 3:] = blocks[2].reshape(3, 3)
-        return f, g, H
+        return f, g.reshape(6), blocks[H_BLOCK, H_PAIR]
+
+
+# The distinct entries (i <= j) of a symmetric 3 x 3, and where each Hessian entry reads them.
+PAIR_I, PAIR_J = np.triu_indices(3)
+_PAIR = np.zeros((3, 3), dtype=np.int64)
+_PAIR[PAIR_I, PAIR_J] = _PAIR[PAIR_J, PAIR_I] = np.arange(6)
+H_PAIR = np.tile(_PAIR, (2, 2))
+H_BLOCK = np.add.outer(np.repeat([0, 1], 3), np.repeat([0, 1], 3))  # 0: (mu, mu), 1: (mu, s), 2: (s, s)
 
 
 def cholesky_solve(A: list[list[float]], b: list[float]) -> list[float] | None:
@@ -427,7 +446,7 @@ def newton_fit(nll: _WeightedGaussianNLL, V0: np.ndarray, *, max_iter: int = 100
                 lam = max(1e-8, 10.0 * lam)
                 continue
             V_new = V + np.array(step)
-            f_new = nll.value(V_new) if nll.in_box(V_new) else math.inf
+            f_new = nll.boxed_value(V_new)
             if f_new <= f:
                 accepted = True
                 break
