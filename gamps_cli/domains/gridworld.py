@@ -299,7 +299,9 @@ def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, 
       one product and one sum), the bias corrections, learning rate and eps folded into two
       precomputed rows per step.
     Equal to ``torch.optim.Adam`` on the unpooled autograd NLL to rounding (the tests: 1e-13
-    after 500 steps)."""
+    after 500 steps). The two products stay BLAS ``dot``s: OpenBLAS's gemv gives the same bits
+    at every alignment (tests/test_fits.py, 8 offsets) and runs one thread below ``m n = 9216``
+    (``K`` is at most 148 x 20), and the elementwise-and-sum form measured 1.6-1.9x slower."""
     b1, b2 = betas
     A, M = gw.N_ACTIONS, gw.N_EFFECTS
     AM, G = A * M, len(w)
