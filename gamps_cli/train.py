@@ -16,7 +16,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from gamps_cli.domains import domain_info, get_domain
 from gamps_cli.errors import InvalidValueError
@@ -110,7 +110,7 @@ def make_config(algo: str, env: str, n_trajectories: int, iterations: int, **ove
 
 
 def experiment_grid(exp, *, algo=None, n=None, iterations=None, seed=None, seeds=None,
-                    overrides: dict[str, Any] | None = None) -> tuple[list[TrainConfig], list[int]]:
+                    overrides: dict[str, Any] | None = None) -> tuple[list[TrainConfig], Sequence[int]]:
     """The training grid of an experiment (:class:`gamps_cli.config.Experiment`), as
     ``gamps train --experiment`` runs it: its configs (sizes x algorithms, in that order)
     and its seeds, with the command-line values ``algo``, ``n``, ``iterations``, ``seed``
@@ -123,8 +123,8 @@ def experiment_grid(exp, *, algo=None, n=None, iterations=None, seed=None, seeds
     iters = validate.count("--iterations", iterations) if iterations is not None else exp.iterations
     if seed is not None and seeds is not None:
         raise InvalidValueError("give --seed S or --seeds K, not both")
-    seed_list = ([validate.seed("--seed", seed)] if seed is not None
-                 else list(range(validate.count("--seeds", seeds) if seeds is not None else exp.runs)))
+    seed_list = ([validate.seed("--seed", seed)] if seed is not None  # a range, not a list: --seeds 10^13 must
+                 else range(validate.count("--seeds", seeds) if seeds is not None else exp.runs))  # reach the memory check
     settings = {"policy_seed": exp.policy_seed, "q": exp.q, **exp.extra}
     settings.update({k: v for k, v in (overrides or {}).items() if v is not None})
     return [make_config(a, exp.env, size, iters, **dict(settings)) for size in sizes for a in algos], seed_list

@@ -177,8 +177,8 @@ def test_the_heartbeat_renews_the_leases(interrupted_run, monkeypatch):
 
 
 # =========================================================================== signals and kills
-KILL_SPECS = dict(algo="gamps", n=300, k=60, seeds=(0, 1))
-KILL_ARGS = ("train", "-a", "gamps", "--env", "gridworld", "-n", 300, "-k", 60, "--seeds", 2)
+KILL_SPECS = dict(algo="gamps", n=300, k=200, seeds=(0, 1))  # runs long enough to be signalled mid-run (~1 s each)
+KILL_ARGS = ("train", "-a", "gamps", "--env", "gridworld", "-n", 300, "-k", 200, "--seeds", 2)
 
 
 @pytest.fixture(scope="module")
@@ -337,11 +337,13 @@ def test_a_killed_worker_interrupts_its_run_and_the_others_go_on(tmp_path, refer
     worker runs the third job, and --resume finishes the two as if nothing happened."""
     store = open_store(tmp_path)
     jobs, _ = plan(store, specs(**{**KILL_SPECS, "seeds": (0, 1, 2)}))
-    started: set[int] = set()
+    live: set[int] = set()  # runs with a stored iteration and not yet their final record (k = K)
 
     def kill_workers(run_id, rec):
-        started.add(run_id)
-        if len(started) == 2 and not getattr(kill_workers, "done", False):
+        # both workers busy with a run at once (a run can end before the second worker has
+        # started: then the first worker's next run and the second's first are the two)
+        (live.discard if rec.k == KILL_SPECS["k"] else live.add)(run_id)
+        if len(live) == 2 and not getattr(kill_workers, "done", False):
             kill_workers.done = True
             for pid in children_of(os.getpid()):
                 if "spawn_main" in _cmdline(pid):
