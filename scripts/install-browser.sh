@@ -8,20 +8,8 @@ if [ -x /usr/bin/chromium ]; then
     exit 0
 fi
 
-sudo=""
-if [ "$(id -u)" -ne 0 ]; then
-    command -v sudo >/dev/null || { echo "install-browser: not root and no sudo: install chromium and chromium-driver by hand" >&2; exit 1; }
-    sudo="sudo"
-fi
-
-log="$(mktemp)"
-trap 'rm -f "$log"' EXIT
-export DEBIAN_FRONTEND=noninteractive
-if ! { $sudo apt-get update -q && $sudo apt-get install -y -q --no-install-recommends chromium chromium-driver; } >"$log" 2>&1; then
-    cat "$log" >&2
-    echo "install-browser: apt-get failed to install chromium chromium-driver (output above)" >&2
-    exit 1
-fi
+source "$(dirname "$0")/apt-install.sh"
+apt_install install-browser chromium chromium-driver
 if [ ! -x /usr/bin/chromium ]; then
     echo "install-browser: apt-get succeeded but /usr/bin/chromium is missing" >&2
     exit 1

@@ -11,20 +11,8 @@ if have_initdb; then
     exit 0
 fi
 
-sudo=""
-if [ "$(id -u)" -ne 0 ]; then
-    command -v sudo >/dev/null || { echo "install-postgres: not root and no sudo: install Debian's postgresql package by hand" >&2; exit 1; }
-    sudo="sudo"
-fi
-
-log="$(mktemp)"
-trap 'rm -f "$log"' EXIT
-export DEBIAN_FRONTEND=noninteractive
-if ! { $sudo apt-get update -q && $sudo apt-get install -y -q --no-install-recommends postgresql; } >"$log" 2>&1; then
-    cat "$log" >&2
-    echo "install-postgres: apt-get failed to install postgresql (output above)" >&2
-    exit 1
-fi
+source "$(dirname "$0")/apt-install.sh"
+apt_install install-postgres postgresql
 if ! have_initdb; then
     echo "install-postgres: apt-get succeeded but no /usr/lib/postgresql/*/bin/initdb exists" >&2
     exit 1

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import pytest
 
+from needs import missing
+
 CHROMIUM = os.environ.get("GAMPS_CHROMIUM", "/usr/bin/chromium")
 FLAGS = (
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -72,10 +74,7 @@ def require_chromium() -> str:
     """The Chromium binary; skips the calling test when it is absent, fails it under CI=true."""
     if Path(CHROMIUM).is_file() and os.access(CHROMIUM, os.X_OK):
         return CHROMIUM
-    msg = f"{CHROMIUM} not found: run `bash scripts/install-browser.sh` (Debian chromium)"
-    if os.environ.get("CI") == "true":
-        pytest.fail(f"CI=true and {msg}", pytrace=False)
-    pytest.skip(msg)
+    missing(f"{CHROMIUM} not found: run `bash scripts/install-browser.sh` (Debian chromium)")
 
 
 @pytest.fixture

@@ -18,12 +18,12 @@ Fixtures:
 from __future__ import annotations
 
 import itertools
-import os
 import re
 
 import pytest
 
 from gamps_cli import pgserver
+from needs import missing
 
 BACKENDS = ["sqlite", "postgresql"]
 _counter = itertools.count()
@@ -33,9 +33,7 @@ _counter = itertools.count()
 def pg_server():
     reason = pgserver.missing_reason()
     if reason:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI=true requires the PostgreSQL tests to run, but {reason}", pytrace=False)
-        pytest.skip(reason)
+        missing(reason)
     server = pgserver.PgServer().start()
     try:
         yield server

@@ -177,18 +177,25 @@ def test_newer_schema_is_refused_naming_the_release_to_install(tmp_path):
     assert fingerprint(home / "gamps.db") == before
 
 
-def test_another_programs_database_is_refused_unmodified(tmp_path):
-    """Before schema 4 the file was switched to WAL mode before it was looked at."""
-    db = tmp_path / "theirs.db"
+def foreign_database(db: Path, *statements: str) -> Path:
+    """An SQLite file of another program (``statements``), which opening as a store must
+    refuse without changing a byte of it."""
     con = sqlite3.connect(db)
-    con.execute("CREATE TABLE customers (id INTEGER PRIMARY KEY, name TEXT)")
-    con.execute("INSERT INTO customers (name) VALUES ('Ada')")
+    for sql in statements:
+        con.execute(sql)
     con.commit()
     con.close()
     before = fingerprint(db)
     with pytest.raises(SchemaError, match="not a gamps store"):
-        Store(f"sqlite:///{db}", tmp_path / "home")
+        Store(f"sqlite:///{db}", db.parent / "home")
     assert fingerprint(db) == before
+    return db
+
+
+def test_another_programs_database_is_refused_unmodified(tmp_path):
+    """Before schema 4 the file was switched to WAL mode before it was looked at."""
+    db = foreign_database(tmp_path / "theirs.db", "CREATE TABLE customers (id INTEGER PRIMARY KEY, name TEXT)",
+                          "INSERT INTO customers (name) VALUES ('Ada')")
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("theirs")) == ["theirs.db"]  # no -wal / -shm
     con = sqlite3.connect(db)
     assert con.execute("PRAGMA journal_mode").fetchone() == ("delete",)
@@ -196,15 +203,7 @@ def test_another_programs_database_is_refused_unmodified(tmp_path):
 
 
 def test_a_view_alone_is_not_an_empty_database(tmp_path):
-    db = tmp_path / "view.db"
-    con = sqlite3.connect(db)
-    con.execute("CREATE VIEW v AS SELECT 1 AS x")
-    con.commit()
-    con.close()
-    before = fingerprint(db)
-    with pytest.raises(SchemaError, match="not a gamps store"):
-        Store(f"sqlite:///{db}", tmp_path / "home")
-    assert fingerprint(db) == before
+    foreign_database(tmp_path / "view.db", "CREATE VIEW v AS SELECT 1 AS x")
 
 
 def drop_column(home: Path, table: str, column: str) -> None:

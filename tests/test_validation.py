@@ -24,6 +24,8 @@ from unittest import mock
 
 import numpy as np
 import pytest
+
+from needs import missing
 import torch
 
 from envs import gridworld as gw
@@ -573,10 +575,7 @@ def tmpfs(path: Path, size: str, *, read_only: bool = False):
         if r.returncode != 0:
             why = f"mount failed: {r.stderr.strip()}"
     if why:
-        msg = f"a full or read-only disk needs a tmpfs mount ({why})"
-        if os.environ.get("CI") == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
+        missing(f"a full or read-only disk needs a tmpfs mount ({why})")
     try:
         yield path
     finally:
