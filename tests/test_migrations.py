@@ -252,26 +252,24 @@ def test_identity_is_enforced_by_the_database_with_nulls(tmp_path):
     open_store(home).engine.dispose()
     con = sqlite3.connect(home / "gamps.db")
     prov = "'{}', '0', '{}', '2026-01-01'"
+
+    def inserted_once(sql: str) -> None:  # the first insert goes in, the same row again is refused
+        con.execute(sql)
+        with pytest.raises(sqlite3.IntegrityError, match="UNIQUE"):
+            con.execute(sql)
+
     ds = ("INSERT INTO datasets (env_id, role, n_trajectories, n_transitions, policy_seed, train_id, path, sha256, seed, "
           f"config, code_version, package_versions, created_at) VALUES ('e', 'train', 5, 5, 0, NULL, '', '', 0, {prov})")
-    con.execute(ds)
-    with pytest.raises(sqlite3.IntegrityError, match="UNIQUE"):
-        con.execute(ds)
+    inserted_once(ds)
     con.execute(ds.replace("5, 5, 0", "6, 6, 0"))  # another N is another dataset
     model = ("INSERT INTO models (dataset_id, env_id, kind, weighting, q, fit_loss, fit_iterations, path, sha256, fit_key, "
              f"seed, config, code_version, package_versions, created_at) VALUES (1, 'e', 'k', 'ml', 2, 0, 1, '', '', 'abc', 0, {prov})")
-    con.execute(model)
-    with pytest.raises(sqlite3.IntegrityError, match="UNIQUE"):
-        con.execute(model)
+    inserted_once(model)
     ev = f"INSERT INTO evaluations (model_id, metrics, seed, config, code_version, package_versions, created_at) VALUES (1, '{{}}', 0, {prov})"
-    con.execute(ev)
-    with pytest.raises(sqlite3.IntegrityError, match="UNIQUE"):
-        con.execute(ev)
+    inserted_once(ev)
     run = ("INSERT INTO runs (algo, env_id, config_hash, status, iterations_done, seed, config, code_version, "
            f"package_versions, created_at) VALUES ('gamps', 'e', 'h', 'running', 0, 0, {prov})")
-    con.execute(run)
-    with pytest.raises(sqlite3.IntegrityError, match="UNIQUE"):
-        con.execute(run)
+    inserted_once(run)
     con.execute(run.replace("0, 0, '{}'", "0, 1, '{}'"))  # another seed is another run
     con.close()
 
