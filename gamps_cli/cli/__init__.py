@@ -77,7 +77,7 @@ def main() -> None:
         sys.exit(2)  # the help has been shown
     except click_exc.UsageError as e:
         where = f"gamps {e.ctx.command_path.split(' ', 1)[1]}" if e.ctx and " " in e.ctx.command_path else "gamps"
-        sys.stderr.write(f"error: {e.format_message()} (see `{where} --help`)\n")
+        sys.stderr.write(f"error: {_plain(e.format_message())} (see `{where} --help`)\n")
         sys.exit(e.exit_code)
     except click_exc.ClickException as e:
         sys.stderr.write(f"error: {e.format_message()}\n")
@@ -86,3 +86,15 @@ def main() -> None:
         sys.stderr.write("aborted\n")
         sys.exit(1)
     sys.exit(rv if isinstance(rv, int) else 0)
+
+
+_TYPE_WORDS = {"is not a valid int.": "is not a valid integer (a whole number, e.g. 1000).",
+               "is not a valid float.": "is not a valid number (e.g. 0.01)."}
+
+
+def _plain(message: str) -> str:
+    """click's type names in words (``'1e3' is not a valid int.`` -> ``... integer ...``)."""
+    for short, words in _TYPE_WORDS.items():
+        if message.endswith(short):
+            return message[: -len(short)] + words
+    return message
