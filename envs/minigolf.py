@@ -20,9 +20,12 @@ Outcome, a function of the next state only:
 maximum speed ``v_hole`` would roll past it; this is the paper's rule
 ``v_min <= v0 <= v_max`` with ``v_max^2 = v_hole^2 + v_min^2`` written in terms of ``x'``.
 
-The physics is implemented once, as batched float64 torch functions (any batch shape,
-no Python loop over elements) shared by :class:`MinigolfEnv`, dataset collection and
-model rollouts.  All randomness goes through an explicit :class:`torch.Generator`.
+The physics is implemented as batched float64 torch functions (any batch shape, no
+Python loop over elements) shared by :class:`MinigolfEnv`, dataset collection and the
+generic torch rollouts, and once more as numpy functions (``*_np``: the same IEEE
+operations in the same order, so the same bits) for the minigolf domain's numpy
+rollouts and evaluation, where torch's per-op overhead on arrays of a few hundred
+entries dominated.  All randomness goes through an explicit :class:`torch.Generator`.
 """
 
 from __future__ import annotations
@@ -65,6 +68,9 @@ __all__ = [
     "reward_and_termination",
     "step_batch",
     "sample_initial",
+    "roll_distance_np",
+    "next_state_np",
+    "reward_and_termination_np",
     "MinigolfEnv",
 ]
 
@@ -265,6 +271,32 @@ def sample_initial(generator: torch.Generator, shape: torch.Size | tuple[int, ..
         float64 tensor of the given shape.
     """
     return X0_HIGH * torch.rand(torch.Size(shape), generator=generator, dtype=DTYPE)
+
+
+# --------------------------------------------------------------------------- physics, numpy
+def roll_distance_np(x: np.ndarray, v0: np.ndarray) -> np.ndarray:
+    """:func:`roll_distance` on float64 numpy arrays (the same operations, the same bits).
+    Where no ball starts in the far area, ``far_len = 0`` and the distance is exactly
+    ``energy / D1`` (``0 + (energy - 0) / D1``), computed alone."""
+    energy = 0.5 * v0 * v0
+    if x.size and x.max() < BOUNDARY:  # (a NaN state takes the general path)
+        return energy / D1
+    far_len = np.maximum(x - BOUNDARY, 0.0)
+    far_energy = D2 * far_len
+    return np.where(energy <= far_energy, energy / D2, far_len + (energy - far_energy) / D1)
+
+
+def next_state_np(x: np.ndarray, action: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """:func:`next_state` on float64 numpy arrays (the same operations, the same bits)."""
+    v0 = np.minimum(np.maximum(action, ACTION_LOW), ACTION_HIGH) * PUTTER_LENGTH * (1.0 + eps)  # torch.clamp's order
+    return x - roll_distance_np(x, v0)
+
+
+def reward_and_termination_np(x_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reward_and_termination` of float64 numpy next states: (reward, terminated)."""
+    short = x_next > 0.0
+    reward = np.where(short, REWARD_STEP, np.where(x_next < -HOLE_OVERSHOOT, REWARD_LOST, REWARD_HOLE))
+    return reward, ~short
 
 
 # --------------------------------------------------------------------------- env

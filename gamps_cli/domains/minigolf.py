@@ -73,33 +73,62 @@ class MinigolfDomain(Domain):
         return RectifiedLinearGaussianModel(lr=lr)
 
     def q_values(self, policy, model, batch, generator, settings: dict | None = None) -> torch.Tensor:
-        """Monte Carlo Q from M imagined rollouts of H steps per (s, a) of the batch."""
+        """Monte Carlo Q from M imagined rollouts of H steps per (s, a) of the batch: the
+        draws of :func:`gamps_cli.value.rollout_q` (the same generator calls, in the same
+        order and shapes), the arithmetic in numpy (:func:`rollout_returns`); models and
+        policies it does not know go through the generic torch :func:`rollout_q`."""
         from envs import minigolf as mg
+        from gamps_cli.value import draw_rollout_noise
 
         st = {**self.train_defaults(), **(settings or {})}
+        M, H = int(st["rollouts"]), int(st["rollout_horizon"])
         m = batch.mask_NT
-        q = rollout_q(policy, model, batch.obs_NT[m], batch.act_NT[m], rollouts=int(st["rollouts"]),
-                      horizon=int(st["rollout_horizon"]), gamma=self.gamma, reward_fn=mg.reward_and_termination,
-                      generator=generator)
-        out = torch.zeros(m.shape, dtype=torch.float64)
-        out[m] = q
-        return out
+        pol, step = NumpyRBFPolicy.of(policy), numpy_step(model)
+        if pol is None or step is None:
+            q = rollout_q(policy, model, batch.obs_NT[m], batch.act_NT[m], rollouts=M, horizon=H, gamma=self.gamma,
+                          reward_fn=mg.reward_and_termination, generator=generator)
+            out = torch.zeros(m.shape, dtype=torch.float64)
+            out[m] = q
+            return out
+        m_np = m.numpy()
+        obs, act = _scalar(batch.obs_NT)[m_np], _scalar(batch.act_NT)[m_np]  # [B]
+        B = obs.shape[0]
+        noise = draw_rollout_noise(model, 1, B, M, H, generator)
+        ret = rollout_returns(step, pol, np.repeat(obs, M), np.repeat(act, M), noise["model"].numpy().reshape(H, B * M),
+                              noise["policy"].numpy().reshape(H, B * M), gamma=self.gamma, horizon=H)
+        out = np.zeros(m_np.shape)
+        out[m_np] = ret.reshape(B, M).mean(-1)
+        return torch.from_numpy(out)
 
     def v_values(self, policy, model, batch, generator, settings: dict | None = None) -> torch.Tensor:
         """Monte Carlo ``V(s)``: the mean of M imagined rollouts of H steps from each data
-        state, each starting with a fresh action ``a ~ pi(.|s)`` (SPEC §1)."""
+        state, each starting with a fresh action ``a ~ pi(.|s)`` (SPEC §1). The draws are
+        those of ``policy.sample`` on the ``[B * M, 1]`` repeated states, then of
+        :func:`rollout_q` with one rollout each; the arithmetic in numpy, as :meth:`q_values`."""
         from envs import minigolf as mg
+        from gamps_cli.value import draw_rollout_noise
 
         st = {**self.train_defaults(), **(settings or {})}
-        M, m = int(st["rollouts"]), batch.mask_NT
-        obs = batch.obs_NT[m]  # [B, 1]
-        obs_BM = obs.repeat_interleave(M, dim=0)  # [B*M, 1]: one rollout per fresh action
-        act_BM = policy.sample(obs_BM, generator)
-        v = rollout_q(policy, model, obs_BM, act_BM, rollouts=1, horizon=int(st["rollout_horizon"]), gamma=self.gamma,
-                      reward_fn=mg.reward_and_termination, generator=generator)
-        out = torch.zeros(m.shape, dtype=torch.float64)
-        out[m] = v.reshape(-1, M).mean(-1)
-        return out
+        M, H, m = int(st["rollouts"]), int(st["rollout_horizon"]), batch.mask_NT
+        pol, step = NumpyRBFPolicy.of(policy), numpy_step(model)
+        if pol is None or step is None:
+            obs_BM = batch.obs_NT[m].repeat_interleave(M, dim=0)  # [B*M, 1]: one rollout per fresh action
+            act_BM = policy.sample(obs_BM, generator)
+            v = rollout_q(policy, model, obs_BM, act_BM, rollouts=1, horizon=H, gamma=self.gamma,
+                          reward_fn=mg.reward_and_termination, generator=generator)
+            out = torch.zeros(m.shape, dtype=torch.float64)
+            out[m] = v.reshape(-1, M).mean(-1)
+            return out
+        m_np = m.numpy()
+        x0 = np.repeat(_scalar(batch.obs_NT)[m_np], M)  # [B * M]
+        K = x0.shape[0]
+        a0 = pol.sample_with(x0, torch.randn((K, 1), generator=generator, dtype=torch.float64).numpy()[:, 0])
+        noise = draw_rollout_noise(model, 1, K, 1, H, generator)
+        ret = rollout_returns(step, pol, x0, a0, noise["model"].numpy().reshape(H, K),
+                              noise["policy"].numpy().reshape(H, K), gamma=self.gamma, horizon=H)
+        out = np.zeros(m_np.shape)
+        out[m_np] = ret.reshape(-1, M).mean(-1)
+        return torch.from_numpy(out)
 
     def evaluation_metrics(self, policy, model, train, validation, *, q, generator, settings=None):
         """Without exact DP: the model's NLLs and the cosine of its MVG with the true-dynamics one."""
@@ -111,28 +140,151 @@ class MinigolfDomain(Domain):
 
     def evaluate_return(self, policy, generator, settings: dict | None = None) -> float:
         """Monte Carlo return on the real env over ``eval_episodes`` episodes; every draw is
-        made up front from ``generator``, so policies evaluated with the same generator
-        seed meet the same initial states and noise (common random numbers)."""
+        made up front from ``generator`` (initial states ``[n]``, putter noise ``[H, n]``,
+        the policy's standard normals ``[H, n, 1]``), so policies evaluated with the same
+        generator seed meet the same initial states and noise (common random numbers).
+        The episodes run in numpy (:func:`rollout_returns` with the true physics)."""
         from envs import minigolf as mg
 
+        pol = NumpyRBFPolicy.of(policy)
+        if pol is None:
+            raise TypeError(f"minigolf evaluates one-dimensional Gaussian RBF policies, got {type(policy).__name__}")
         st = {**self.train_defaults(), **(settings or {})}
         n, H = int(st["eval_episodes"]), self.horizon
-        x = mg.sample_initial(generator, (n,))
-        eps = mg.sample_noise(generator, (H, n))
-        z = torch.randn((H, n, 1), generator=generator, dtype=torch.float64)
-        ret = torch.zeros(n, dtype=torch.float64)
-        alive = torch.ones(n, dtype=torch.bool)
-        disc = 1.0
-        for t in range(H):
-            a = policy.sample_with(x[:, None], z[t])[:, 0]
-            x2 = mg.next_state(x, a, eps[t])
-            r, done = mg.reward_and_termination(x, x2)
-            ret += torch.where(alive, disc * r, 0.0)
-            alive &= ~done
-            if t + 1 < H:
-                x = torch.where(done, x, x2)
-            disc *= self.gamma
+        x = mg.sample_initial(generator, (n,)).numpy()
+        eps = mg.sample_noise(generator, (H, n)).numpy()
+        z = torch.randn((H, n, 1), generator=generator, dtype=torch.float64).numpy()[..., 0]
+        ret = rollout_returns(mg.next_state_np, pol, x, pol.sample_with(x, z[0]), eps, z[1:], gamma=self.gamma,
+                              horizon=H)
         return float(ret.mean())
+
+
+def _scalar(t: torch.Tensor) -> np.ndarray:
+    """The scalar state or action of each step, ``[..., 1]`` -> ``[...]`` float64 numpy."""
+    return t.detach().numpy()[..., 0].astype(np.float64, copy=False)
+
+
+class NumpyRBFPolicy:
+    """Mean and sampling of a one-dimensional Gaussian RBF policy
+    (:class:`~gamps_cli.policies.GaussianPolicy` on :class:`~gamps_cli.policies.RBFFeatures`)
+    in numpy, from the policy's parameters: the operations of ``GaussianPolicy.mean`` and
+    ``sample_with``, in the same order (the standard deviation is torch's
+    ``exp(log_std)`` itself)."""
+
+    def __init__(self, weights: np.ndarray, centres: np.ndarray, width: float, std: float) -> None:
+        self.w_F1 = np.asarray(weights, dtype=np.float64).reshape(-1, 1)
+        self.c_F1 = np.asarray(centres, dtype=np.float64).reshape(-1, 1)
+        # -(d ** 2) / (2 width^2) as d * d * (-1 / (2 width^2)): the same bits where 2 width^2
+        # is a power of two (the SPEC's width 4: 32), else the division itself
+        scale = 2.0 * float(width) ** 2
+        self.neg_inv_scale = -1.0 / scale if math.frexp(scale)[0] == 0.5 else None
+        self.scale = scale
+        self.std = float(std)
+
+    @classmethod
+    def of(cls, policy) -> NumpyRBFPolicy | None:
+        """The numpy form of ``policy``, or None for another policy class."""
+        if not (type(policy) is GaussianPolicy and type(policy.features) is RBFFeatures and policy.action_dim == 1):
+            return None
+        return cls(policy.weights[0].detach().numpy(), policy.features.centres.numpy(), policy.features.width,
+                   float(torch.exp(policy.log_std.detach())[0]))
+
+    def mean(self, x: np.ndarray) -> np.ndarray:
+        """``theta_mu . phi(x)`` of scalar states ``x`` (``[K]``): the features as ``[F, K]``,
+        summed over F in order."""
+        phi = x - self.c_F1  # [F, K]
+        phi *= phi
+        if self.neg_inv_scale is not None:
+            phi *= self.neg_inv_scale
+        else:
+            np.negative(phi, out=phi)
+            phi /= self.scale
+        np.exp(phi, out=phi)
+        phi *= self.w_F1
+        return phi.sum(0)
+
+    def sample_with(self, x: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """``mean + std * noise`` for standard-normal ``noise`` (``[K]``)."""
+        return self.mean(x) + self.std * noise
+
+
+class _LinearGaussianStep:
+    """:meth:`RectifiedLinearGaussianModel.sample_next` in numpy (the same operations in
+    the same order): ``x - max(0, mu + sigma * z)``."""
+
+    def __init__(self, V_mu, V_logsig) -> None:
+        self.m0, self.m1, self.m2 = (float(v) for v in V_mu)
+        self.s0, self.s1, self.s2 = (float(v) for v in V_logsig)
+
+    def __call__(self, x: np.ndarray, a: np.ndarray, z: np.ndarray) -> np.ndarray:
+        mu = x * self.m0
+        mu += a * self.m1
+        mu += self.m2
+        t = x * self.s0
+        t += a * self.s1
+        t += self.s2
+        np.exp(t, out=t)
+        t *= z
+        t += mu
+        np.maximum(t, 0.0, out=t)
+        return x - t
+
+
+def numpy_step(model):
+    """The numpy next-state function ``(x, a, noise) -> x'`` of a minigolf model (the
+    rectified linear-Gaussian model or the true physics), or None for another class."""
+    from envs import minigolf as mg
+
+    if type(model) is RectifiedLinearGaussianModel:
+        return _LinearGaussianStep(model.V_mu.tolist(), model.V_logsig.tolist())
+    if type(model) is MinigolfTrueDynamics:
+        return mg.next_state_np
+    return None
+
+
+def rollout_returns(step, policy: NumpyRBFPolicy, x: np.ndarray, a: np.ndarray, z_step: np.ndarray,
+                    z_policy: np.ndarray, *, gamma: float, horizon: int) -> np.ndarray:
+    """The discounted return of each of K rollouts (``[K]``) from states ``x`` and first
+    actions ``a`` (``[K]``): ``step(x, a, z_step[h])`` draws the next state, the known
+    reward and termination score it (rewards stop at termination), the policy draws the
+    next action with ``z_policy[h]`` (``[H, K]`` and ``[>= H - 1, K]``).
+
+    The numbers of :func:`gamps_cli.value.rollout_q` (the same operations in the same
+    order per rollout), batched over the rollouts still going, with one loop over the
+    horizon. A rollout goes on only while the ball stops short (reward -1), so every live
+    rollout has the same return so far, ``-sum_{j<h} gamma^j`` added up in order: one
+    Python float (the same IEEE additions as a per-rollout array). The rollouts that end
+    at step h (in the hole: + 0, lost: + gamma^h * -100) leave the arrays with their
+    final return; each step computes only the live ones, and the loop stops when none is
+    left."""
+    from envs import minigolf as mg
+
+    out = np.empty(x.shape[0])
+    idx = None  # the live rollouts' indices, None while all are live
+    ret, disc = 0.0, 1.0  # the live rollouts' return so far, gamma^h
+    with np.errstate(over="ignore", invalid="ignore"):  # sigma may overflow on far balls
+        for h in range(horizon):
+            x_next = step(x, a, z_step[h] if idx is None else z_step[h].take(idx))
+            short = x_next > 0.0
+            live = np.count_nonzero(short)
+            if live < short.size:  # the rollouts that end here: in the hole or lost
+                end = (~short).nonzero()[0]
+                lost = x_next.take(end) < -mg.HOLE_OVERSHOOT
+                out[end if idx is None else idx.take(end)] = np.where(lost, ret + disc * mg.REWARD_LOST,
+                                                                       ret + disc * mg.REWARD_HOLE)
+                if live == 0:
+                    return out
+                keep = short.nonzero()[0]
+                idx = keep if idx is None else idx.take(keep)
+                x_next = x_next.take(keep)
+            ret += disc * mg.REWARD_STEP
+            if h + 1 == horizon:
+                break
+            disc *= gamma
+            x = x_next
+            a = policy.sample_with(x, z_policy[h] if idx is None else z_policy[h].take(idx))
+    out[slice(None) if idx is None else idx] = ret
+    return out
 
 
 class RectifiedLinearGaussianModel(TransitionModel):
