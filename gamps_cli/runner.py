@@ -1,10 +1,12 @@
 """Running many (config, seed) training runs: planning against the store, worker
 processes for parallel seeds, and the parent as the only database writer.
 
-Every iteration is written as it completes, together with the run's checkpoint, in one
-transaction; a run's status is running, finished, failed (with its reason) or
-interrupted. All run computations use one torch thread, in process and in workers
-alike, so results are bit-identical whatever the number of workers.
+Every iteration is written with the run's checkpoint after it, in one transaction: as
+it completes in process, a chunk of iterations at a time from worker processes (at
+most :data:`FLUSH_SECONDS` after each was received, and before the run's end); a run's
+status is running, finished, failed (with its reason) or interrupted. All run
+computations use one torch thread, in process and in workers alike, so results are
+bit-identical whatever the number of workers.
 
 Lifecycle:
 
@@ -32,11 +34,12 @@ Lifecycle:
 from __future__ import annotations
 
 import collections
-import multiprocessing as mp
+import functools
 import os
 import signal
 import sys
 import threading
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing.connection import wait as wait_ready
@@ -51,11 +54,16 @@ from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.errors import GampsError, InvalidValueError
 from gamps_cli.store import DatasetRow, Lease, RunRow, Store
 from gamps_cli.train import Diverged, IterationRecord, TrainConfig, run_loop
+from gamps_cli.workers import Worker
+from gamps_cli.workers import context as worker_context
+from gamps_cli.workers import stop_all as stop_workers
 
 HEARTBEAT_SECONDS = 10.0
 """How often the parent renews the leases of its runs (store.LEASE_SECONDS is 60)."""
 WORKER_START_FAILURES = 3
 """Worker processes that may die before running anything before :class:`WorkerError`."""
+FLUSH_SECONDS = 0.5
+"""The longest a received iteration of a worker's run waits before it is stored."""
 
 
 class ResumeError(GampsError):
@@ -277,12 +285,16 @@ def execute(
     store: Store, jobs: list[Job], *, workers: int | None = 1,
     on_iteration: Callable[[int, IterationRecord], None] | None = None, on_done: Callable[[int, str], None] | None = None,
     executor: str = "local", scheduler: str | None = None, chunk_seconds: float | None = None,
+    started: list[Worker] | None = None,
 ) -> list[Outcome]:
     """Run the jobs: with the ``local`` executor in process for ``workers == 1``, else in
     worker processes; with ``dask`` as tasks on the Dask scheduler at ``scheduler`` (or on
     a LocalCluster of ``workers`` processes started here; see :mod:`gamps_cli.cluster`,
     ``chunk_seconds`` its work per task). ``on_iteration(run_id, record)`` after each
-    stored iteration, ``on_done(run_id, status)`` when a run ends. On SIGINT/SIGTERM,
+    stored iteration (local workers: as it arrives, stored within :data:`FLUSH_SECONDS`
+    and before its run ends), ``on_done(run_id, status)`` when a run ends. ``started``: local
+    workers started before the jobs were planned (:func:`gamps_cli.workers.start`), used
+    by the pool and stopped otherwise. On SIGINT/SIGTERM,
     KeyboardInterrupt or any error of the parent, the runs not ended are marked
     interrupted and the exception is raised. Both executors give the same results bit
     for bit; this process is the only database writer in both."""
@@ -304,16 +316,21 @@ def execute(
         if on_iteration:
             on_iteration(run_id, rec)
 
-    def write_chunk(run_id: int, records: list[IterationRecord], state: bytes) -> None:
+    def write_chunk(run_id: int, records: list[IterationRecord], state: bytes, notify: bool = True) -> None:
         """Iterations of one run and its checkpoint after the last, in one transaction (the
         same rows and run state as writing them one by one)."""
         last = records[-1]
         store.record_iterations(run_id, records, iterations_done=last.k + 1 if last.grad_norm is not None else last.k,
                                 checkpoint=state)
         finals[run_id] = last.ret
-        if on_iteration:
+        if on_iteration and notify:
             for rec in records:
                 on_iteration(run_id, rec)
+
+    def received(run_id: int, rec: IterationRecord) -> None:
+        """The local pool's iterations, as they arrive (stored by :func:`write_chunk`)."""
+        if on_iteration:
+            on_iteration(run_id, rec)
 
     def end(run_id: int, status: str, reason: str) -> None:
         if not store.end_run(run_id, status, reason):
@@ -323,6 +340,9 @@ def execute(
         if on_done:
             on_done(run_id, status)
 
+    pool = executor == "local" and workers > 1 and len(jobs) > 1
+    if not pool:
+        stop_workers(started or [])
     try:
         with _Stop() as stop, lease:
             if executor == "dask":
@@ -334,7 +354,8 @@ def execute(
                 with _one_thread():
                     _execute_here(store, jobs, write, end, stop)
             else:
-                _execute_pool(store, jobs, workers, write, end, stop)
+                _execute_pool(store, jobs, workers, received, functools.partial(write_chunk, notify=False), end, stop,
+                              started)
     except BaseException:
         for j in jobs:
             if j.run_id not in results:  # only where this process still holds the run
@@ -405,39 +426,39 @@ def _worker_main(conn, parent_pid: int) -> None:
         conn.send(("ready",))
 
 
-class _Worker:
-    """A worker process and the parent's end of its pipe."""
-
-    def __init__(self, ctx) -> None:
-        self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker_main, args=(child, os.getpid()), name="gamps-worker", daemon=True)
-        self.process.start()
-        child.close()
-        self.job: Job | None = None
-        self.stored = False  # an iteration of its current job was stored
-        self.stopped = False
-
-    def stop(self) -> None:
-        self.stopped = True
-        if self.process.is_alive():
-            self.process.kill()
-        self.process.join(5)
-        self.conn.close()
-
-
-def _execute_pool(store: Store, jobs: list[Job], workers: int, write, end, stop: _Stop) -> None:
-    """The jobs in up to ``workers`` processes; the parent writes what they send."""
-    ctx = mp.get_context("spawn")
+def _execute_pool(store: Store, jobs: list[Job], workers: int, received, write_chunk, end, stop: _Stop,
+                  started: list[Worker] | None = None) -> None:
+    """The jobs in up to ``workers`` processes (``started`` first: workers started before
+    the jobs were planned); the parent writes what they send. A run's iterations are
+    stored a chunk at a time with its checkpoint after the last, in one transaction: when
+    the oldest has waited :data:`FLUSH_SECONDS`, when the run ends or its worker dies,
+    and on a stop -- so every iteration received is stored, and the parent's commits do
+    not take a core from the workers once per iteration (figure2: 9920 rows, 320 runs)."""
+    ctx = worker_context()
     pending = collections.deque(jobs)
     remaining = {j.run_id for j in jobs}
-    live: list[_Worker] = []
+    started = list(started or [])
+    n_live = min(workers, len(jobs))
+    live: list[Worker] = started[:n_live]
+    stop_workers(started[n_live:])
     start_failures = 0
+    unsaved: dict[int, tuple[float, list[IterationRecord], list[bytes]]] = {}  # run id -> (first, records, [state])
+
+    def flush(run_id: int) -> None:
+        chunk = unsaved.pop(run_id, None)
+        if chunk is not None:
+            write_chunk(run_id, chunk[1], chunk[2][0])
+
+    def flush_due(now: float) -> None:
+        for run_id in [r for r, (t0, _, _) in unsaved.items() if now - t0 >= FLUSH_SECONDS]:
+            flush(run_id)
 
     def finish(run_id: int, status: str, reason: str) -> None:
+        flush(run_id)
         end(run_id, status, reason)
         remaining.discard(run_id)
 
-    def dispatch(w: _Worker) -> None:
+    def dispatch(w: Worker) -> None:
         while pending and not stop.requested:
             j = pending.popleft()
             try:
@@ -457,14 +478,18 @@ def _execute_pool(store: Store, jobs: list[Job], workers: int, write, end, stop:
         except OSError:
             pass
 
-    def handle(w: _Worker, msg) -> None:
+    def handle(w: Worker, msg) -> None:
         if msg[0] == "ready":
             dispatch(w)
         elif msg[0] == "iteration":
             _, run_id, rec, state = msg
-            write(run_id, rec, state)
+            chunk = unsaved.setdefault(run_id, (time.monotonic(), [], [state]))
+            chunk[1].append(rec)
+            chunk[2][0] = state
             w.stored = True
+            received(run_id, rec)
             if stop.requested:  # at an iteration boundary: stop it here
+                flush(run_id)
                 w.job = None
                 w.stop()
         else:
@@ -472,7 +497,7 @@ def _execute_pool(store: Store, jobs: list[Job], workers: int, write, end, stop:
             w.job = None
             finish(run_id, status, reason)
 
-    def died(w: _Worker) -> None:
+    def died(w: Worker) -> None:
         nonlocal start_failures
         code = w.process.exitcode
         w.stop()
@@ -488,11 +513,12 @@ def _execute_pool(store: Store, jobs: list[Job], workers: int, write, end, stop:
                 raise WorkerError(f"worker processes die before running anything (last: exit code {code})")
 
     try:
-        live.extend(_Worker(ctx) for _ in range(min(workers, len(jobs))))
+        live.extend(Worker(ctx) for _ in range(n_live - len(live)))
         while remaining:
             if stop.requested and all(w.job is None for w in live):
                 raise KeyboardInterrupt
-            wait_ready([w.conn for w in live] + [w.process.sentinel for w in live], timeout=0.5)
+            timeout = min([FLUSH_SECONDS - (time.monotonic() - t0) for t0, _, _ in unsaved.values()], default=0.5)
+            wait_ready([w.conn for w in live] + [w.process.sentinel for w in live], timeout=max(0.0, min(0.5, timeout)))
             for w in list(live):
                 try:
                     while not w.stopped and w.conn.poll():
@@ -503,8 +529,10 @@ def _execute_pool(store: Store, jobs: list[Job], workers: int, write, end, stop:
                     died(w)
                 if w.stopped:
                     live.remove(w)
+            flush_due(time.monotonic())
             if not stop.requested:
-                live.extend(_Worker(ctx) for _ in range(min(workers, len(pending)) - len(live)))
+                live.extend(Worker(ctx) for _ in range(min(workers, len(pending)) - len(live)))
     finally:
-        for w in live:
-            w.stop()
+        stop_workers(live)
+        for run_id in list(unsaved):  # what was received is stored, whatever stopped the loop
+            flush(run_id)

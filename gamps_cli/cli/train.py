@@ -127,8 +127,7 @@ def train(
 
     Example: gamps train --algo gamps --seeds 20
     """
-    torch_threads()
-    from gamps_cli.runner import execute, plan
+    from gamps_cli import workers as local_workers
 
     g = globals_of(ctx)
     check_train_options(algo=algo, env=env, n_trajectories=n_trajectories, iterations=iterations, seed=seed, seeds=seeds,
@@ -136,6 +135,21 @@ def train(
     check_executor_options(executor, scheduler, workers)
     q = validate.q_norm("--q", q) if q is not None else None
     exp = get_experiment(experiment, g.experiments)
+    # The local executor's workers import torch while this process does and plans.
+    started = local_workers.start(workers) if executor == "local" and (workers or 1) > 1 else []
+    try:
+        _train(g, exp, started, algo=algo, env=env, n_trajectories=n_trajectories, iterations=iterations, seed=seed,
+               seeds=seeds, workers=workers, executor=executor, scheduler=scheduler, resume=resume, force=force,
+               min_ess_ratio=min_ess_ratio, baseline=baseline, policy_lr=policy_lr, q=q, fmt=fmt)
+    finally:
+        local_workers.stop_all(started)
+
+
+def _train(g, exp, started, *, algo, env, n_trajectories, iterations, seed, seeds, workers, executor, scheduler, resume,
+           force, min_ess_ratio, baseline, policy_lr, q, fmt) -> None:
+    torch_threads()
+    from gamps_cli.runner import execute, plan
+
     if env is not None:
         from dataclasses import replace
 
@@ -167,7 +181,7 @@ def train(
     total = sum(j.spec.cfg.iterations + 1 - j.start_k for j in jobs)
     with train_progress(exp.name, jobs, total) as show:
         outcomes = execute(store, jobs, workers=workers, on_iteration=show.iteration, on_done=show.done,
-                           executor=executor, scheduler=scheduler)
+                           executor=executor, scheduler=scheduler, started=started)
     rows = [o.as_dict() for o in sorted(done + outcomes, key=lambda o: o.run_id)]
     emit_rows(rows, fmt, title="runs")
 

@@ -1,0 +1,60 @@
+"""The local executor's worker processes, startable before this process imports torch.
+
+A worker is a fresh interpreter (``spawn``: never a fork of a process holding torch's
+thread pools or a database connection) whose start-up is mostly ``import torch`` (about
+1.4 s here). ``gamps train --workers N`` starts its workers with :func:`start` as soon as
+its options are checked, so they import torch while this process imports it, plans the
+runs and collects the datasets, instead of after (issue 11: about 1 s less per grid on
+two cores). This module imports no torch; the worker's loop is
+:func:`gamps_cli.runner._worker_main`, imported in the worker.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+
+
+def context():
+    """The start method of every worker: ``spawn``."""
+    return mp.get_context("spawn")
+
+
+def _entry(conn, parent_pid: int) -> None:
+    from gamps_cli.runner import _worker_main
+
+    _worker_main(conn, parent_pid)
+
+
+class Worker:
+    """A worker process and the parent's end of its pipe. The worker sends ``("ready",)``
+    once it has imported what it needs, then runs the jobs it is sent."""
+
+    def __init__(self, ctx=None) -> None:
+        ctx = ctx if ctx is not None else context()
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_entry, args=(child, os.getpid()), name="gamps-worker", daemon=True)
+        self.process.start()
+        child.close()
+        self.job = None
+        self.stored = False  # an iteration of its current job was received
+        self.stopped = False
+
+    def stop(self) -> None:
+        """Kill it (if alive) and close its pipe; idempotent."""
+        self.stopped = True
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(5)
+        self.conn.close()
+
+
+def start(n: int) -> list[Worker]:
+    """``n`` workers, starting now (each imports torch in its own process)."""
+    ctx = context()
+    return [Worker(ctx) for _ in range(max(0, n))]
+
+
+def stop_all(workers: list[Worker]) -> None:
+    for w in workers:
+        w.stop()

@@ -1,0 +1,154 @@
+"""The local executor's worker pool (gamps_cli.workers, runner._execute_pool): workers
+started before the runs are planned are the ones that run them (and are stopped when
+not needed), and the iterations the parent receives are stored in chunks -- every one
+of them, whether the run ends, its worker dies or the parent stops. Real processes, a
+real SQLite store; the runs are compared with in-process ones number for number."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import gamps_cli.runner as runner_mod
+from gamps_cli import workers as local_workers
+from gamps_cli.runner import RunSpec, execute, plan
+from gamps_cli.store import Store
+from gamps_cli.train import load_state, make_config
+from processes import one_torch_thread  # noqa: F401 (an autouse fixture)
+
+COLUMNS = ["seed", "k", "return", "grad_norm", "ess", "fit_loss"]
+
+
+def open_store(home: Path) -> Store:
+    return Store(f"sqlite:///{home / 'gamps.db'}", home)
+
+
+def specs(k: int = 4, seeds=(0, 1, 2), n: int = 50) -> list[RunSpec]:
+    return [RunSpec(make_config("gamps", "gridworld", n, k), s) for s in seeds]
+
+
+def frame(store: Store) -> pd.DataFrame:
+    df = store.iterations_frame()
+    return df[COLUMNS].sort_values(["seed", "k"]).reset_index(drop=True)
+
+
+def worker_pids() -> set[int]:
+    """This process's live worker processes (spawned interpreters)."""
+    out = set()
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry.name}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry.name}/cmdline", "rb") as f:
+                cmd = f.read()
+        except OSError:
+            continue
+        if ppid == os.getpid() and b"spawn_main" in cmd:
+            out.add(int(entry.name))
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> pd.DataFrame:
+    home = tmp_path_factory.mktemp("reference")
+    store = open_store(home)
+    execute(store, plan(store, specs())[0], workers=1)
+    return frame(store)
+
+
+def stored_per_run(store: Store) -> dict[int, int]:
+    its = store.iterations_frame()
+    return its.groupby("run_id").size().to_dict() if not its.empty else {}
+
+
+def test_workers_started_before_planning_run_the_jobs_and_are_stopped(tmp_path, reference):
+    started = local_workers.start(2)
+    pids = {w.process.pid for w in started}
+    seen: set[int] = set()
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs())
+    execute(store, jobs, workers=2, started=started, on_iteration=lambda rid, rec: seen.update(worker_pids()))
+    assert seen and seen <= pids, (seen, pids)  # no other worker was started
+    assert not any(w.process.is_alive() for w in started)
+    pd.testing.assert_frame_equal(frame(store), reference)
+
+
+@pytest.mark.parametrize("workers, n_jobs", [(1, 3), (2, 1)])
+def test_started_workers_the_runs_do_not_need_are_stopped(tmp_path, reference, workers, n_jobs):
+    """In process (one worker, or one job) the started workers are stopped at once."""
+    started = local_workers.start(3)
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(seeds=(0, 1, 2)[:n_jobs]))
+    execute(store, jobs, workers=workers, started=started)
+    assert not any(w.process.is_alive() for w in started)
+    pd.testing.assert_frame_equal(frame(store), reference[reference["seed"] < n_jobs].reset_index(drop=True))
+
+
+def test_more_started_workers_than_jobs_are_stopped(tmp_path, reference):
+    started = local_workers.start(3)
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(seeds=(0, 1)))
+    execute(store, jobs, workers=3, started=started)
+    assert not any(w.process.is_alive() for w in started)
+    pd.testing.assert_frame_equal(frame(store), reference[reference["seed"] < 2].reset_index(drop=True))
+
+
+def check_consistent(store: Store) -> None:
+    its = store.iterations_frame()
+    for run in store.runs():
+        ks = its.loc[its["run_id"] == run.id, "k"].tolist()
+        assert ks == list(range(len(ks))), f"run {run.id}: iterations {ks}"
+        assert run.iterations_done == len(ks) - (run.status == "finished")
+        if ks:
+            assert load_state(run.checkpoint)["k"] == run.iterations_done
+
+
+def test_received_iterations_are_stored_when_the_parent_stops(tmp_path, monkeypatch):
+    """Nothing is stored before a stop (chunks never fall due here): the parent's error
+    in the middle of the runs still stores every iteration it had received, each run at
+    an iteration boundary with its checkpoint."""
+    monkeypatch.setattr(runner_mod, "FLUSH_SECONDS", 1e9)
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(k=200, seeds=(0, 1), n=300))
+    received: dict[int, int] = {}
+
+    def count_then_stop(run_id, rec):
+        received[run_id] = received.get(run_id, 0) + 1
+        if rec.k == 20:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        execute(store, jobs, workers=2, on_iteration=count_then_stop)
+    assert stored_per_run(store) == received and max(received.values()) >= 21
+    assert {r.status for r in store.runs()} == {"interrupted"}
+    check_consistent(store)
+
+
+def test_received_iterations_are_stored_when_a_worker_dies(tmp_path, monkeypatch):
+    """Chunks never fall due: the iterations of a run whose worker is killed are stored
+    when the parent sees it die, and the run is interrupted (not failed) and resumable."""
+    monkeypatch.setattr(runner_mod, "FLUSH_SECONDS", 1e9)
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(k=200, seeds=(0, 1), n=300))
+    received: dict[int, int] = {}
+
+    def count_then_kill(run_id, rec):
+        received[run_id] = received.get(run_id, 0) + 1
+        if rec.k == 10 and not getattr(count_then_kill, "done", False):
+            count_then_kill.done = True
+            for pid in worker_pids():
+                os.kill(pid, signal.SIGKILL)
+
+    outcomes = execute(store, jobs, workers=2, on_iteration=count_then_kill)
+    killed = [o for o in outcomes if o.status == "interrupted"]
+    assert killed and all("SIGKILL" in o.reason for o in killed)
+    stored = stored_per_run(store)
+    assert {o.run_id: stored.get(o.run_id, 0) for o in killed} == {o.run_id: received.get(o.run_id, 0) for o in killed}
+    assert max(stored.values()) >= 11
+    check_consistent(store)
