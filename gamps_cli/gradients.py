@@ -42,6 +42,7 @@ Baselines are component-wise and variance-minimising (Peters & Schaal 2008), see
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -93,6 +94,30 @@ def _masked(x: torch.Tensor, mask: torch.Tensor, name: str) -> torch.Tensor:
     return torch.where(m, x, torch.zeros((), dtype=DTYPE, device=x.device))
 
 
+def _np(x) -> np.ndarray:
+    """The numpy form of a CPU tensor or array-like (a view of a tensor's memory: no copy)."""
+    return x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def _np_bool_mask(mask_NT) -> np.ndarray:
+    """:func:`_bool_mask` in numpy."""
+    m = _np(mask_NT)
+    if m.ndim != 2:
+        raise ValueError(f"mask_NT must have shape [N, T], got {tuple(m.shape)}")
+    return m if m.dtype == np.bool_ else m != 0
+
+
+def _np_masked(x, mask: np.ndarray, name: str) -> np.ndarray:
+    """:func:`_masked` in numpy (``np.where``: padding garbage cannot leak)."""
+    x = _np(x).astype(np.float64, copy=False)
+    if tuple(x.shape[:2]) != tuple(mask.shape):
+        raise ValueError(
+            f"{name} has shape {tuple(x.shape)}, incompatible with mask_NT shape "
+            f"{tuple(mask.shape)}"
+        )
+    return np.where(mask if x.ndim == 2 else mask[..., None], x, 0.0)
+
+
 def _check_baseline(baseline: str) -> None:
     if baseline not in BASELINES:
         raise ValueError(
@@ -139,10 +164,10 @@ def per_decision_weights(logratio_NT: torch.Tensor, mask_NT: torch.Tensor) -> to
     = exp(sum_{l<=t} mask[i,l] * logratio[i,l])`` -- a ``cumsum`` in log space, then
     ``exp``. Padding positions are set to 0.
     """
-    mask = _bool_mask(mask_NT)
-    lr = _masked(logratio_NT, mask, "logratio_NT")
-    rho = torch.exp(torch.cumsum(lr, dim=1))
-    return torch.where(mask, rho, torch.zeros((), dtype=DTYPE, device=rho.device))
+    mask = _np_bool_mask(mask_NT)
+    lr = _np_masked(logratio_NT, mask, "logratio_NT")
+    with np.errstate(over="ignore", invalid="ignore"):  # inf / nan weights are the caller's to judge, as in torch
+        return torch.from_numpy(np.where(mask, np.exp(np.cumsum(lr, axis=1)), 0.0))
 
 
 def trajectory_weights(logratio_NT: torch.Tensor, mask_NT: torch.Tensor) -> torch.Tensor:
@@ -151,8 +176,9 @@ def trajectory_weights(logratio_NT: torch.Tensor, mask_NT: torch.Tensor) -> torc
     Shape ``[N]``; the product of the per-step ratios over the valid steps of each
     trajectory (1 for an empty trajectory).
     """
-    mask = _bool_mask(mask_NT)
-    return torch.exp(_masked(logratio_NT, mask, "logratio_NT").sum(dim=1))
+    mask = _np_bool_mask(mask_NT)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return torch.from_numpy(np.exp(_np_masked(logratio_NT, mask, "logratio_NT").sum(axis=1)))
 
 
 def ess(rho_N: torch.Tensor) -> torch.Tensor:
@@ -162,10 +188,10 @@ def ess(rho_N: torch.Tensor) -> torch.Tensor:
     weights do not overflow/underflow. Equals N for equal weights, 1 for a single
     nonzero weight; defined as 0 when every weight is 0 (no effective sample).
     """
-    rho = torch.as_tensor(rho_N).to(DTYPE).reshape(-1)
-    if rho.numel() == 0:
+    rho = _np(rho_N).astype(np.float64, copy=False).reshape(-1)
+    if rho.size == 0:
         return torch.zeros((), dtype=DTYPE)
-    scale = float(rho.abs().amax())
+    scale = float(np.abs(rho).max())
     r = rho / scale if scale > 0 else rho  # (a NaN scale: not > 0, and then den is NaN: 0)
     den = float((r * r).sum())
     return torch.tensor(float(r.sum()) ** 2 / den if den > 0 else 0.0, dtype=DTYPE)
@@ -182,12 +208,12 @@ def mvg_coefficients(
     The MVG is ``g = sum_{i,t} c[i,t] score[i,t]``; a tabular policy can scatter ``c``
     into its sparse score instead of building a dense ``[N, T, P]`` score.
     """
-    mask = _bool_mask(mask_NT)
+    mask = _np_bool_mask(mask_NT)
     N, T = mask.shape
-    rho = _masked(rho_NT, mask, "rho_NT")
-    q = _masked(q_NT, mask, "q_NT")
-    disc = discounts(T, gamma, device=mask.device)
-    return disc.unsqueeze(0) * rho * q / max(N, 1)
+    rho = _np_masked(rho_NT, mask, "rho_NT")
+    q = _np_masked(q_NT, mask, "q_NT")
+    disc = float(gamma) ** np.arange(T, dtype=np.float64)
+    return torch.from_numpy(disc * rho * q / max(N, 1))
 
 
 def mvg(

@@ -8,6 +8,7 @@ batched over any leading shape of observations and actions. Scores are closed-fo
 from __future__ import annotations
 
 import math
+import weakref
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -69,6 +70,27 @@ class Policy(ABC):
         return coeff.reshape(-1).to(DTYPE) @ s
 
 
+_FLAT_CACHE: dict[tuple[int, int, int, int], tuple] = {}
+
+
+def _flat_index(obs: torch.Tensor, act: torch.Tensor, n_states: int, n_actions: int) -> np.ndarray:
+    """:meth:`TabularSoftmaxPolicy.flat_index`, cached by the tensors' identity and version
+    (weak references: a freed tensor's id reused by another is not a hit)."""
+    key = (id(obs), id(act), n_states, n_actions)
+    hit = _FLAT_CACHE.get(key)
+    if hit is not None and hit[0]() is obs and hit[1]() is act and hit[2] == (obs._version, act._version):
+        return hit[3]
+    o, a = obs.numpy().astype(np.int64), act.numpy().astype(np.int64)
+    if o.size and (o.min() < 0 or o.max() >= n_states or a.min() < 0 or a.max() >= n_actions):
+        raise IndexError(f"states must be in 0..{n_states - 1} and actions in 0..{n_actions - 1}")
+    flat = o * n_actions + a
+    flat.flags.writeable = False
+    if len(_FLAT_CACHE) >= 8:
+        _FLAT_CACHE.clear()
+    _FLAT_CACHE[key] = (weakref.ref(obs), weakref.ref(act), (obs._version, act._version), flat)
+    return flat
+
+
 class TabularSoftmaxPolicy(Policy):
     """Softmax over ``n_actions`` with logits ``theta[s, :]`` (linear in the one-hot state).
 
@@ -92,9 +114,57 @@ class TabularSoftmaxPolicy(Policy):
                 raise ValueError(f"fixed must be [S] = [{self.n_states}] actions in -1..{self.n_actions - 1}")
             self._fixed_rows = self.fixed >= 0
             self._fixed_onehot = torch.nn.functional.one_hot(self.fixed.clamp_min(0), self.n_actions).to(DTYPE)
+            self._fixed_rows_np = self._fixed_rows.numpy()
+        self._tables: tuple[int, np.ndarray, np.ndarray] | None = None
 
     def with_params(self, theta: torch.Tensor) -> "TabularSoftmaxPolicy":
-        return TabularSoftmaxPolicy(theta.reshape(self.n_states, self.n_actions), self.fixed)
+        """A copy at ``theta`` (``[S * A]`` or ``[S, A]``) sharing the fixed rows (they are
+        never modified): only ``theta`` is copied."""
+        theta = torch.as_tensor(theta, dtype=DTYPE)
+        if theta.numel() != self.n_states * self.n_actions:
+            raise ValueError(f"theta has {theta.numel()} entries, expected {self.n_states * self.n_actions}")
+        new = object.__new__(TabularSoftmaxPolicy)
+        new.__dict__.update(self.__dict__)
+        new.theta = theta.reshape(-1).clone()
+        new._tables = None
+        return new
+
+    def tables_np(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(pi(a | s), log pi(a | s))`` as read-only numpy ``[S, A]`` arrays: :meth:`probs`
+        and :meth:`log_table` (the same formulas, max-subtracted, in numpy: equal to
+        rounding), computed once per value of ``theta`` (an in-place change of ``theta``
+        bumps its version and recomputes them). Without autograd."""
+        version = self.theta._version
+        cached = self._tables
+        if cached is None or cached[0] != version:
+            z = self.theta.detach().numpy().reshape(self.n_states, self.n_actions)
+            z = z - z.max(-1, keepdims=True)
+            ez = np.exp(z)
+            total = ez.sum(-1, keepdims=True)
+            pi, logpi = ez / total, z - np.log(total)
+            if self.fixed is not None:
+                rows = self._fixed_rows_np
+                onehot = self._fixed_onehot.numpy()[rows]
+                pi[rows] = onehot
+                logpi[rows] = np.where(onehot > 0, 0.0, -np.inf)
+            pi.flags.writeable = logpi.flags.writeable = False
+            cached = self._tables = (version, pi, logpi)
+        return cached[1], cached[2]
+
+    def score_norm_table_np(self, q: float = 2.0) -> np.ndarray:
+        """``|| onehot(a) - pi(. | s) ||_q`` (the norm of the score of (s, a) over all
+        parameters) for every (s, a), numpy ``[S, A]``; 0 in fixed states."""
+        pi, _ = self.tables_np()
+        rows = np.eye(self.n_actions)[None, :, :] - pi[:, None, :]  # [S, A, A]
+        if math.isinf(q):
+            table = np.abs(rows).max(-1)
+        elif q == 2.0:
+            table = np.sqrt((rows * rows).sum(-1))
+        else:
+            table = (np.abs(rows) ** q).sum(-1) ** (1.0 / q)
+        if self.fixed is not None:
+            table[self._fixed_rows_np] = 0.0
+        return table
 
     @property
     def logits(self) -> torch.Tensor:
@@ -145,15 +215,31 @@ class TabularSoftmaxPolicy(Policy):
 
     def weighted_score_sum(self, obs: torch.Tensor, act: torch.Tensor, coeff: torch.Tensor) -> torch.Tensor:
         """``sum_n c_n (onehot(a_n) - pi(. | s_n))`` in row ``s_n``, as ``C - pi * C.sum(-1)``
-        with ``C[s, a]`` the coefficients summed per (s, a) (one scalar index_add instead
-        of ``[n, A]`` rows: the same sum up to rounding, ~5x faster); 0 in fixed rows."""
-        key = obs.reshape(-1).long() * self.n_actions + act.reshape(-1).long()
-        C = torch.zeros(self.n_params, dtype=DTYPE).index_add_(0, key, coeff.reshape(-1).to(DTYPE))
+        with ``C[s, a]`` the coefficients summed per (s, a) (one ``bincount`` in sample order,
+        the sums of a sequential ``index_add_``, instead of ``[n, A]`` rows: the same sum up to
+        rounding, ~5x faster); 0 in fixed rows. Numpy, without autograd (a ``coeff`` or
+        ``theta`` that requires grad takes the same steps in torch)."""
+        if coeff.requires_grad or self.theta.requires_grad:
+            key = obs.reshape(-1).long() * self.n_actions + act.reshape(-1).long()
+            C = torch.zeros(self.n_params, dtype=DTYPE).index_add_(0, key, coeff.reshape(-1).to(DTYPE))
+            C = C.reshape(self.n_states, self.n_actions)
+            out = C - self.probs() * C.sum(-1, keepdim=True)
+            if self.fixed is not None:
+                out = torch.where(self._fixed_rows[:, None], torch.zeros_like(out), out)
+            return out.reshape(-1)
+        key = self.flat_index(obs, act).reshape(-1)
+        C = np.bincount(key, weights=coeff.reshape(-1).to(DTYPE).numpy(), minlength=self.n_params)
         C = C.reshape(self.n_states, self.n_actions)
-        out = C - self.probs() * C.sum(-1, keepdim=True)
+        out = C - self.tables_np()[0] * C.sum(-1, keepdims=True)
         if self.fixed is not None:
-            out = torch.where(self._fixed_rows[:, None], torch.zeros_like(out), out)
-        return out.reshape(-1)
+            out[self._fixed_rows_np] = 0.0
+        return torch.from_numpy(out.reshape(-1))
+
+    def flat_index(self, obs: torch.Tensor, act: torch.Tensor) -> np.ndarray:
+        """``s * A + a`` (read-only numpy int64, the shape of ``obs``): the entry of (s, a) in
+        ``theta`` and in ``[S, A]`` tables; checked to be in range. Cached for the last few
+        pairs of tensors (a run reads the same batch every iteration)."""
+        return _flat_index(obs, act, self.n_states, self.n_actions)
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         probs = self.probs()[obs.long()].reshape(-1, self.n_actions)

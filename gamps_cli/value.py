@@ -1,12 +1,19 @@
 """Q-functions: exact dynamic programming on tabular MDPs.
 
-All functions take a transition tensor ``P_SAS[s, a, s']``, rewards ``R_SA``, the policy
-table ``pi_SA`` and the discount, and are differentiable (autograd flows through the
-linear solve), which the tests use as one of the references.
+The torch functions take a transition tensor ``P_SAS[s, a, s']``, rewards ``R_SA``, the
+policy table ``pi_SA`` and the discount, and are differentiable (autograd flows through
+the linear solve), which the tests use as one of the references.
+
+:func:`effect_values` and :func:`effect_return` are the same DP in numpy for dynamics
+given as movement effects (the gridworld's: ``P[s, a, s'] = sum_m E[s, a, m] 1[s' =
+move(s, m)]``, with ``E`` the effect probabilities, shared by all states for the effect
+model): no ``[S, A, S]`` tensor, a few small numpy calls (the training loop's Q and
+return, every iteration).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 DTYPE = torch.float64
@@ -48,6 +55,35 @@ def expected_return(
     """``J = E_{s_0 ~ mu}[V(s_0)]``."""
     _, V = evaluate_policy(P_SAS, R_SA, pi_SA, gamma)
     return mu_S @ V
+
+
+def _effect_v(move_SM: np.ndarray, effects: np.ndarray, R_SA: np.ndarray, pi_SA: np.ndarray, gamma: float
+              ) -> np.ndarray:
+    """``V^{pi}`` of effect dynamics: ``(I - gamma P_pi) V = r_pi`` with
+    ``P_pi[s, s'] = sum_m (sum_a pi(a|s) E[s, a, m]) 1[s' = move(s, m)]``."""
+    S = move_SM.shape[0]
+    pe = pi_SA @ effects if effects.ndim == 2 else np.einsum("sa,sam->sm", pi_SA, effects)  # [S, M]
+    flat = (np.arange(S)[:, None] * S + move_SM).reshape(-1)
+    P_pi = np.bincount(flat, weights=pe.reshape(-1), minlength=S * S).reshape(S, S)
+    return np.linalg.solve(np.eye(S) - gamma * P_pi, (pi_SA * R_SA).sum(-1))
+
+
+def effect_values(move_SM: np.ndarray, effects: np.ndarray, R_SA: np.ndarray, pi_SA: np.ndarray, gamma: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``(Q [S, A], V [S])`` (numpy) of the dynamics ``P[s, a, s'] = sum_m E[s, a, m]
+    1[s' = move_SM[s, m]]``; ``effects`` is ``E`` ``[S, A, M]``, or ``[A, M]`` shared by all
+    states. The numbers of :func:`evaluate_policy` on that ``P`` (to rounding):
+    ``Q[s, a] = R[s, a] + gamma sum_m E[s, a, m] V[move(s, m)]``."""
+    V = _effect_v(move_SM, effects, R_SA, pi_SA, gamma)
+    Vm = V[move_SM]  # [S, M]
+    Q = R_SA + gamma * (Vm @ effects.T if effects.ndim == 2 else (effects * Vm[:, None, :]).sum(-1))
+    return Q, V
+
+
+def effect_return(move_SM: np.ndarray, effects: np.ndarray, R_SA: np.ndarray, pi_SA: np.ndarray, mu_S: np.ndarray,
+                  gamma: float) -> float:
+    """``J = E_{s_0 ~ mu}[V(s_0)]`` of :func:`effect_values`'s dynamics."""
+    return float(mu_S @ _effect_v(move_SM, effects, R_SA, pi_SA, gamma))
 
 
 def softmax_policy_gradient(

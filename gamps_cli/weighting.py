@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import InvalidValueError
-from gamps_cli.gradients import ess, per_decision_weights, trajectory_weights
+from gamps_cli.gradients import _np, ess, per_decision_weights, trajectory_weights
 from gamps_cli.policies import Policy, TabularSoftmaxPolicy
 
 WEIGHTINGS = ("ml", "gamps")
@@ -54,7 +55,11 @@ def parse_q(value: str | float) -> float:
 
 
 def log_ratios(policy: Policy, batch: TrajectoryBatch) -> torch.Tensor:
-    """``log pi(a|s) - log pi_b(a|s)`` per step, zero on padding."""
+    """``log pi(a|s) - log pi_b(a|s)`` per step, zero on padding (a tabular policy: its
+    ``log pi`` table read at the data's pairs, in numpy)."""
+    if isinstance(policy, TabularSoftmaxPolicy) and not policy.theta.requires_grad:
+        logpi = policy.tables_np()[1].reshape(-1)[policy.flat_index(batch.obs_NT, batch.act_NT)]
+        return torch.from_numpy(np.where(batch.mask_NT.numpy(), logpi - batch.logp_b_NT.numpy(), 0.0))
     lr = policy.log_prob(batch.obs_NT, batch.act_NT) - batch.logp_b_NT
     return torch.where(batch.mask_NT, lr, torch.zeros_like(lr))
 
@@ -81,18 +86,19 @@ def gradient_aware_weights(
 
     ``rho_NT``: the per-decision importance weights when the caller has them already.
     """
-    mask = batch.mask_NT
+    rho = importance_weights(policy, batch) if rho_NT is None else rho_NT
     if isinstance(policy, TabularSoftmaxPolicy):
         # The norm depends on (s, a) only: a table of S x A norms read at the data's pairs
-        # (the same numbers as the per-sample call, at a fraction of its cost).
-        S, A = policy.n_states, policy.n_actions
-        table = policy.score_norm(torch.arange(S).repeat_interleave(A), torch.arange(A).repeat(S), q).reshape(S, A)
-        norms = table[batch.obs_NT, batch.act_NT]
-    else:
-        norms = policy.score_norm(batch.obs_NT, batch.act_NT, q)
+        # (the same numbers as the per-sample call, at a fraction of its cost), in numpy.
+        mask = batch.mask_NT.numpy()
+        norms = policy.score_norm_table_np(q).reshape(-1)[policy.flat_index(batch.obs_NT, batch.act_NT)]
+        cum = np.cumsum(np.where(mask, norms, 0.0), axis=1)
+        disc = float(gamma) ** np.arange(batch.horizon, dtype=np.float64)
+        return torch.from_numpy(disc * _np(rho) * cum * mask)
+    mask = batch.mask_NT
+    norms = policy.score_norm(batch.obs_NT, batch.act_NT, q)
     norms = torch.where(mask, norms, torch.zeros_like(norms))
     disc = gamma ** torch.arange(batch.horizon, dtype=torch.float64)
-    rho = importance_weights(policy, batch) if rho_NT is None else rho_NT
     return disc * rho * norms.cumsum(1) * mask
 
 
@@ -108,9 +114,10 @@ def transition_weights(
 
 def normalise(w_NT: torch.Tensor) -> torch.Tensor:
     """Weights scaled to sum to one (the argmax of the weighted likelihood is unchanged)."""
-    total = w_NT.sum()
-    if not torch.isfinite(total) or total <= 0:
+    w = _np(w_NT)
+    total = float(w.sum())
+    if not math.isfinite(total) or total <= 0:
         raise InvalidValueError(
-            f"the transition weights sum to {float(total)}: the policy has left the data's support"
+            f"the transition weights sum to {total}: the policy has left the data's support"
         )
-    return w_NT / total
+    return torch.from_numpy(w / total)

@@ -15,7 +15,7 @@ from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains.base import Domain
 from gamps_cli.models import DTYPE, FitResult, TransitionModel
 from gamps_cli.policies import Policy, TabularSoftmaxPolicy
-from gamps_cli.value import evaluate_policy, expected_return
+from gamps_cli.value import effect_return, effect_values
 
 BEHAVIOUR_LOGIT = 20.0
 UPPER_INIT_STD = 0.1
@@ -114,14 +114,15 @@ class GridworldDomain(Domain):
         return {"model_fit": "adam", "model_steps": int(st.get("model_steps", 500)), "model_lr": float(st.get("model_lr", 0.01))}
 
     def q_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
-        """Exact DP under the model's transition tensor, read at the data's (s, a)."""
-        q_SA, _ = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
-        return q_SA[batch.obs_NT, batch.act_NT]
+        """Exact DP under the model (numpy, :func:`~gamps_cli.value.effect_values`), read at
+        the data's (s, a)."""
+        q_SA, _ = effect_values(self.layout.MOVE, model.effect_probs_np(), gw.REWARD, policy.tables_np()[0], self.gamma)
+        return torch.from_numpy(q_SA.reshape(-1)[policy.flat_index(batch.obs_NT, batch.act_NT)])
 
     def v_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
         """``V_hat(s) = sum_a pi(a|s) Q_hat(s, a)`` under the model (exact), at the data's states."""
-        _, v_S = evaluate_policy(model.transition_tensor(), self.rewards(), policy.probs(), self.gamma)
-        return v_S[batch.obs_NT]
+        _, v_S = effect_values(self.layout.MOVE, model.effect_probs_np(), gw.REWARD, policy.tables_np()[0], self.gamma)
+        return torch.from_numpy(v_S[batch.obs_NT.numpy()])
 
     def evaluation_metrics(self, policy, model, train, validation, *, q, generator=None, settings=None):
         """Table 1's metrics (exact DP) and the Theorem 3.1 terms."""
@@ -130,9 +131,10 @@ class GridworldDomain(Domain):
         return gridworld_metrics(self, policy, model, train, validation, q), {"references": ["oracle", "exact"]}
 
     def evaluate_return(self, policy, generator=None, settings: dict | None = None) -> float:
-        """Exact J from the initial distribution (DP on the true dynamics)."""
-        return float(expected_return(self.true_transitions(), self.rewards(), policy.probs(),
-                                     self.initial_distribution(), self.gamma))
+        """Exact J from the initial distribution (DP on the true dynamics, numpy:
+        :func:`~gamps_cli.value.effect_return`)."""
+        return effect_return(self.layout.MOVE, self.layout.EFFECT_PROBS, gw.REWARD, policy.tables_np()[0],
+                             gw.INITIAL_DIST, self.gamma)
 
     # Exact quantities (tabular only), built once per domain (every iteration reads them).
     def true_transitions(self) -> torch.Tensor:
@@ -185,6 +187,10 @@ class GridworldEffectModel(TransitionModel):
         """``p_hat(m | a)``, ``[A, M]``."""
         return torch.softmax(self.W, dim=-1)
 
+    def effect_probs_np(self) -> np.ndarray:
+        """``p_hat(m | a)`` in numpy, ``[A, M]``."""
+        return softmax_np(self.W.detach().numpy())
+
     def transition_tensor(self) -> torch.Tensor:
         """``P_hat[s, a, s']`` for DP (goal absorbing, as in the geometry)."""
         return self.layout.effects_to_transitions(self.effect_probs())
@@ -201,46 +207,54 @@ class GridworldEffectModel(TransitionModel):
         move = torch.as_tensor(self.layout.MOVE)
         return move[obs.long()] == next_obs.long()[..., None]
 
+    N_KEYS = gw.N_ACTIONS * 32
+    """``action * 32 + code`` of the group keys; padding entries get the extra key ``N_KEYS``."""
+
     def group_keys(self, batch: TrajectoryBatch) -> np.ndarray:
-        """``action * 32 + code`` of each real transition (in the mask's order), ``code`` the
-        bit pattern of its consistent effects. Cached for the last batch seen: a run fits
-        the same (immutable) batch every iteration, only the weights change."""
+        """``action * 32 + code`` of every ``[N, T]`` entry (row-major, flat), ``code`` the bit
+        pattern of its consistent effects; :attr:`N_KEYS` on padding. Cached for the last
+        batch seen: a run fits the same (immutable) batch every iteration, only the weights
+        change."""
         cached = self._keys
         if cached is not None and cached[0] is batch:
             return cached[1]
-        m = batch.mask_NT
-        s, a, s2 = batch.obs_NT[m].numpy(), batch.act_NT[m].numpy(), batch.next_obs_NT[m].numpy()
-        cons = self.layout.MOVE[s] == s2[:, None]  # [B, M]
-        if not bool(cons.any(-1).all()):
+        m = batch.mask_NT.numpy().reshape(-1)
+        s, a, s2 = (x.numpy().reshape(-1) for x in (batch.obs_NT, batch.act_NT, batch.next_obs_NT))
+        cons = self.layout.MOVE[s] == s2[:, None]  # [N T, M]
+        if not bool(cons[m].any(-1).all()):
             raise ValueError(f"a transition is not explained by any movement effect: not {self.layout.env_id} data")
         key = a.astype(np.int64) * 32 + cons.astype(np.int64) @ (1 << np.arange(gw.N_EFFECTS))
+        key = np.where(m, key, self.N_KEYS)
         self._keys = (batch, key)
         return key
 
-    def pooled(self, batch: TrajectoryBatch, weights_NT: torch.Tensor):
-        """``(w_G, a_G, C_GM)``: the transitions' weights summed per (action, consistent-effect
-        pattern) group (4 x 2^5 groups at most; in transition order, as ``index_add_``
-        would), each group's action and pattern."""
-        w = weights_NT[batch.mask_NT].to(DTYPE).numpy()
-        pooled = np.bincount(self.group_keys(batch), weights=w, minlength=gw.N_ACTIONS * 32)
+    def pooled_np(self, batch: TrajectoryBatch, weights_NT: torch.Tensor | np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(w_G, a_G, C_GM)`` (numpy; ``C`` as 0/1 floats): the transitions' weights summed
+        per (action, consistent-effect pattern) group with positive weight (4 x 2^5 groups
+        at most; each sum in transition order, as ``index_add_`` would), each group's action
+        and pattern."""
+        w = np.asarray(weights_NT, dtype=np.float64).reshape(-1)
+        pooled = np.bincount(self.group_keys(batch), weights=w, minlength=self.N_KEYS + 1)[:self.N_KEYS]
         keys = np.flatnonzero(pooled > 0)
-        gc = ((keys % 32)[:, None] >> np.arange(gw.N_EFFECTS)) & 1 == 1  # [G, M]
-        return torch.from_numpy(pooled[keys]), torch.from_numpy(keys // 32), torch.from_numpy(gc)
+        gc = (((keys % 32)[:, None] >> _EFFECT_BITS) & 1).astype(np.float64)  # [G, M]
+        return pooled[keys], keys // 32, gc
+
+    def pooled(self, batch: TrajectoryBatch, weights_NT: torch.Tensor):
+        """:meth:`pooled_np` as tensors, the pattern as booleans."""
+        w, a, gc = self.pooled_np(batch, weights_NT)
+        return torch.from_numpy(w), torch.from_numpy(a), torch.from_numpy(gc > 0)
 
     def fit(self, batch: TrajectoryBatch, weights_NT: torch.Tensor) -> FitResult:
-        gw_, ga, gc = self.pooled(batch, weights_NT)
-
-        def nll(p: torch.Tensor) -> float:
-            return -float((gw_ * torch.log((p[ga] * gc).sum(-1))).sum())
-
+        gw_, ga, gc = self.pooled_np(batch, weights_NT)
         if self.fit_method == "adam":
-            W, grad_max = adam_effect_fit(gw_.numpy(), ga.numpy(), gc.numpy().astype(float), steps=self.steps, lr=self.lr)
+            W, grad_max = adam_effect_fit(gw_, ga, gc, steps=self.steps, lr=self.lr)
             self.W = torch.from_numpy(W)
-            return FitResult(loss=nll(self.effect_probs()), iterations=self.steps, converged=grad_max < 1e-6)
-        p, has_data, iters, kkt = simplex_argmax(gw_.numpy(), ga.numpy(), gc.numpy())  # the 4 actions at once
+            return FitResult(loss=pooled_nll(W, gw_, ga, gc), iterations=self.steps, converged=grad_max < 1e-6)
+        p, has_data, iters, kkt = simplex_argmax(gw_, ga, gc)  # the 4 actions at once
         iters, converged = int(iters.sum()), bool((kkt[has_data] < 1e-8).all())
         self.W = torch.log(torch.from_numpy(p).clamp_min(1e-300))
-        return FitResult(loss=nll(self.effect_probs()), iterations=iters, converged=bool(converged))
+        return FitResult(loss=pooled_nll(self.W.numpy(), gw_, ga, gc), iterations=iters, converged=bool(converged))
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "W": self.W.tolist(), "layout": self.layout.version}
@@ -249,6 +263,24 @@ class GridworldEffectModel(TransitionModel):
         self.W = torch.tensor(np.asarray(state["W"], dtype=np.float64))
         if "layout" in state and state["layout"] != self.layout.version:
             raise ValueError(f"model of gridworld {state['layout']} loaded into a {self.layout.version} model")
+
+
+_EFFECT_BITS = np.arange(gw.N_EFFECTS)
+_ACTION_SUMS = np.repeat(np.kron(np.eye(gw.N_ACTIONS), np.ones((1, gw.N_EFFECTS))), gw.N_EFFECTS, axis=0)
+"""``[A M, A M]``: row ``(a, m)`` sums action ``a``'s entries (``S`` of :func:`adam_effect_fit`)."""
+_IDENTITY = np.eye(gw.N_ACTIONS * gw.N_EFFECTS)
+
+
+def softmax_np(W: np.ndarray) -> np.ndarray:
+    """The max-subtracted softmax over the last axis."""
+    p = np.exp(W - W.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    return p
+
+
+def pooled_nll(W: np.ndarray, w: np.ndarray, a: np.ndarray, C: np.ndarray) -> float:
+    """``-sum_g w_g log(C_g . softmax(W[a_g]))`` of the pooled groups."""
+    return -float((w * np.log((softmax_np(W)[a] * C).sum(-1))).sum())
 
 
 def effect_nll_grad(W: np.ndarray, w: np.ndarray, onehot_GA: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -302,21 +334,18 @@ def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, 
     after 500 steps). The two products stay BLAS ``dot``s: OpenBLAS's gemv gives the same bits
     at every alignment (tests/test_fits.py, 8 offsets) and runs one thread below ``m n = 9216``
     (``K`` is at most 148 x 20), and the elementwise-and-sum form measured 1.6-1.9x slower."""
-    b1, b2 = betas
     A, M = gw.N_ACTIONS, gw.N_EFFECTS
     AM, G = A * M, len(w)
     a = np.asarray(a, dtype=np.int64)
     C = np.asarray(C, dtype=np.float64)
     w = np.asarray(w, dtype=np.float64)
-    onehot = np.eye(A)[a]
     if adam_logit_bound(int(steps), float(lr), tuple(betas)) > 300.0:
-        return _adam_effect_fit_stable(w, onehot, C, steps=steps, lr=lr, betas=betas, eps=eps)
+        return _adam_effect_fit_stable(w, np.eye(A)[a], C, steps=steps, lr=lr, betas=betas, eps=eps)
     C_big = np.zeros((G, AM))
-    C_big[np.arange(G)[:, None], a[:, None] * M + np.arange(M)] = C
-    wsum = onehot.T @ w
-    K = np.vstack([C_big, np.kron(np.eye(A), np.ones((1, M))).repeat(M, axis=0)])  # [G + AM, AM]
-    w_ext = np.concatenate([w, np.repeat(wsum, M)])
-    D_T = np.ascontiguousarray(np.vstack([-C_big, np.eye(AM)]).T)  # [AM, G + AM]
+    C_big[np.arange(G)[:, None], a[:, None] * M + _EFFECT_BITS] = C
+    K = np.concatenate([C_big, _ACTION_SUMS])  # [G + AM, AM]
+    w_ext = np.concatenate([w, np.repeat(np.bincount(a, weights=w, minlength=A), M)])
+    D_T = np.ascontiguousarray(np.concatenate([-C_big, _IDENTITY]).T)  # [AM, G + AM]
     W, e, h = np.zeros(AM), np.empty(AM), np.empty(AM)
     ratio = np.empty(G + AM)
     # The moments scaled by 1 / (1 - b): m' = m / (1 - b1), v' = v / (1 - b2), so that
@@ -324,28 +353,49 @@ def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, 
     # lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps) is then m' / (k1_t sqrt(v') + k2_t).
     mv, gg = np.zeros((2, AM)), np.empty((2, AM))  # (m', v'); (g, g^2)
     m_, v_, g, g2 = mv[0], mv[1], gg[0], gg[1]
-    decay = np.repeat([[b1], [b2]], AM, axis=1)
+    decay, k1, k2 = _adam_rows(int(steps), float(lr), (float(betas[0]), float(betas[1])), float(eps), AM)
+    u = np.empty(AM)
+    # The calls' fixed cost is the fit's cost: ufuncs bound to locals, outputs passed
+    # positionally (a keyword ``out=`` costs a quarter of a small ufunc call), the
+    # per-step rows by iteration.
+    exp, mul, add, sqrt, div, sub = np.exp, np.multiply, np.add, np.sqrt, np.divide, np.subtract
+    K_dot, D_dot = K.dot, D_T.dot
+    for k1_t, k2_t in zip(k1, k2):
+        exp(W, e)
+        K_dot(e, out=ratio)
+        div(w_ext, ratio, ratio)
+        D_dot(ratio, out=h)
+        mul(e, h, g)  # the gradient
+        mul(g, g, g2)
+        mul(mv, decay, mv)
+        add(mv, gg, mv)
+        sqrt(v_, u)
+        mul(u, k1_t, u)
+        add(u, k2_t, u)
+        div(m_, u, u)
+        sub(W, u, W)
+    exp(W, e)  # the gradient at the end, by the same products
+    K_dot(e, out=ratio)
+    div(w_ext, ratio, ratio)
+    D_dot(ratio, out=h)
+    mul(e, h, g)
+    return W.reshape(A, M), float(np.abs(g).max())
+
+
+@functools.lru_cache(maxsize=16)
+def _adam_rows(steps: int, lr: float, betas: tuple[float, float], eps: float, n: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The per-step constants of :func:`adam_effect_fit` (read-only): the moments' decay
+    ``[2, n]`` and the rows ``k1_t``, ``k2_t`` ``[steps, n]``."""
+    b1, b2 = betas
     t = np.arange(1, steps + 1, dtype=np.float64)
     step_t = lr / (1.0 - b1**t) * (1.0 - b1)
-    k1 = list(np.repeat((math.sqrt(1.0 - b2) / (np.sqrt(1.0 - b2**t) * step_t))[:, None], AM, axis=1))
-    k2 = list(np.repeat((eps / step_t)[:, None], AM, axis=1))
-    u = np.empty(AM)
-    for k in range(steps):
-        np.exp(W, out=e)
-        K.dot(e, out=ratio)
-        np.divide(w_ext, ratio, out=ratio)
-        D_T.dot(ratio, out=h)
-        np.multiply(e, h, out=g)  # the gradient
-        np.multiply(g, g, out=g2)
-        np.multiply(mv, decay, out=mv)
-        np.add(mv, gg, out=mv)
-        np.sqrt(v_, out=u)
-        np.multiply(u, k1[k], out=u)
-        np.add(u, k2[k], out=u)
-        np.divide(m_, u, out=u)
-        np.subtract(W, u, out=W)
-    W = W.reshape(A, M)
-    return W, float(np.abs(effect_nll_grad(W, w, onehot, C)).max())
+    decay = np.repeat([[b1], [b2]], n, axis=1)
+    k1 = np.repeat((math.sqrt(1.0 - b2) / (np.sqrt(1.0 - b2**t) * step_t))[:, None], n, axis=1)
+    k2 = np.repeat((eps / step_t)[:, None], n, axis=1)
+    for x in (decay, k1, k2):
+        x.flags.writeable = False
+    return decay, k1, k2
 
 
 def _adam_effect_fit_stable(w, onehot, C, *, steps, lr, betas, eps) -> tuple[np.ndarray, float]:
