@@ -250,6 +250,49 @@ def test_next_state_matches_python_loop_fixed_eps() -> None:
                     ref_step(xv, av, ev)[0], rel=1e-12, abs=1e-12)
 
 
+# ----------------------------------------------------------------- numpy physics
+def _physics_grid():
+    """States near, far, at the boundary, at and past the hole, and a NaN; actions below,
+    within and above the clipping range; noise over [-1, 1]: every pairing, flat."""
+    g = torch.Generator().manual_seed(5)
+    xs = t64([0.0, 1e-9, 0.5, 4.0, 13.0, REF_B, np.nextafter(REF_B, 0.0), np.nextafter(REF_B, 30.0), 14.0, 19.9, 25.0,
+              -0.5, -60.0]).tolist() + (-5.0 + 30.0 * torch.rand(40, generator=g, dtype=torch.float64)).tolist()
+    acts = [-1.0, 0.0, 1e-6, 0.3, 1.0, 2.2, 3.7, 5.0, 7.0] + (-1.0 + 8.0 * torch.rand(9, generator=g, dtype=torch.float64)).tolist()
+    epss = [-1.0, -0.5, 0.0, 0.25, 1.0] + mg.sample_noise(g, (5,)).tolist()
+    x, a, e = (v.reshape(-1) for v in torch.meshgrid(t64(xs), t64(acts), t64(epss), indexing="ij"))
+    return x, a, e
+
+
+def test_numpy_physics_equals_torch_bit_for_bit() -> None:
+    """``*_np`` are the torch functions' operations in numpy: the same bits, on the whole
+    grid (far and near states, both branches of the far area, clipped actions) and on its
+    near-area part alone (the shortcut ``energy / D1`` of :func:`roll_distance_np`)."""
+    x, a, e = _physics_grid()
+    outcomes = set()
+    for keep in (torch.ones_like(x, dtype=torch.bool), x < REF_B, x >= REF_B):
+        xk, ak, ek = x[keep], a[keep], e[keep]
+        v = ak.abs() * 3.0
+        np.testing.assert_array_equal(mg.roll_distance_np(xk.numpy(), v.numpy()), mg.roll_distance(xk, v).numpy())
+        xn = mg.next_state(xk, ak, ek)
+        xn_np = mg.next_state_np(xk.numpy(), ak.numpy(), ek.numpy())
+        np.testing.assert_array_equal(xn_np, xn.numpy())
+        r, term = mg.reward_and_termination(xk, xn)
+        r_np, term_np = mg.reward_and_termination_np(xn_np)
+        np.testing.assert_array_equal(r_np, r.numpy())
+        np.testing.assert_array_equal(term_np, term.numpy())
+        outcomes |= set(r_np.tolist())
+    assert outcomes == {-1.0, 0.0, -100.0}
+    # both far-area branches are on the grid: stopping in the far area and crossing it
+    far = (x >= REF_B).numpy()
+    energy = 0.5 * (a.clamp(REF_A_LOW, REF_A_HIGH) * (1 + e)).numpy() ** 2
+    stops = energy <= REF_D2 * (x.numpy() - REF_B)
+    assert (far & stops).any() and (far & ~stops).any()
+    # a NaN state goes through the general path and gives NaN, as in torch
+    nan = np.array([np.nan, 3.0])
+    np.testing.assert_array_equal(mg.next_state_np(nan, np.ones(2), np.zeros(2)),
+                                  mg.next_state(torch.from_numpy(nan), t64([1.0, 1.0]), t64([0.0, 0.0])).numpy())
+
+
 # ----------------------------------------------------------------- env
 def test_check_env_no_warnings() -> None:
     """check_env (with and without a spec) emits no warning but one we accept.
