@@ -1,8 +1,9 @@
 """The import graph of the command line (issue 11), checked on the modules a real
 command has loaded when it exits, not on timings: `gamps --help`, every `gamps COMMAND
---help` and `gamps ls runs` load none of the heavy libraries; `ls experiments` and the
-reports that only read the store (`report table1/summary/curves`, `show`, `export`,
-`check`) load no torch (pandas where they tabulate, matplotlib where they draw); a
+--help`, `gamps ls runs`, `ls experiments` and `report table1` (every format) load none of
+the heavy libraries; the reports that only read the store (`report summary/curves`,
+`show`, `export`, `check`) load no torch (pandas where they tabulate, matplotlib where
+they draw); a
 training run and a collection load no torch._dynamo, sympy or matplotlib, and run torch
 with one thread. The light registries (static names, the domains' static facts) are
 checked equal to the real ones here too."""
@@ -260,7 +261,7 @@ def test_computing_commands_load_no_compiler_stack(stage, tiny_store):
 READERS = {  # command -> what it may load of HEAVY
     ("ls", "runs"): (),
     ("ls", "experiments"): (),
-    ("report", "table1", "--experiment", "tiny-table1", "--format", "markdown"): ("pandas", "pyarrow"),
+    **{("report", "table1", "--experiment", "tiny-table1", "--format", f): () for f in ("text", "csv", "json", "markdown")},
     ("report", "summary", "--bootstrap", "50"): ("pandas", "pyarrow", "scipy"),
     ("report", "curves", "--out", "figs"): ("pandas", "pyarrow", "matplotlib", "scipy"),
     ("show", "1", "--kind", "run"): ("pandas", "pyarrow"),

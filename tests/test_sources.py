@@ -150,6 +150,21 @@ def test_evaluations_frame_model_fit_and_experiment(store):
     assert len(S.evaluations_frame(store, env=GRID, n=20)) == 1
 
 
+def test_evaluation_rows_are_the_rows_of_evaluations_frame(store):
+    """The plain-dict evaluations (what `report table1` reads) are the frame's rows, under
+    every filter; their columns are every stored evaluation's keys; q filters the models."""
+    exp = Experiment(name="t", env="gridworld", n_trajectories=20, runs=1)
+    for kw in ({}, {"env": "gridworld"}, {"env": "minigolf"}, {"n": 20}, {"n": 50}, {"experiment": exp}):
+        rows, columns = S.evaluation_rows(store, **kw)
+        frame = S.evaluations_frame(store, **kw)
+        assert [r["evaluation_id"] for r in rows] == frame["evaluation_id"].tolist(), kw
+        assert set(columns) == set(store.evaluations_frame().columns) == set(frame.columns)
+        for r, f in zip(rows, frame.to_dict(orient="records")):
+            assert all(r[k] == f[k] or (r[k] is None and pd.isna(f[k])) for k in r)
+    q = store.get_model(1).q
+    assert len(S.evaluation_rows(store, q=q)[0]) == 1 and S.evaluation_rows(store, q=q + 1)[0] == []
+
+
 def test_weights_frame_lower_area_mass(store):
     w = S.weights_frame(store)
     assert w["dataset_id"].tolist() == [1, 2] and set(w["env_id"]) == {GRID}  # minigolf is not tabular

@@ -42,54 +42,72 @@ def table1(
     Example: gamps report table1 --format markdown
     """
     from gamps_cli.domains import domain_info
-    from gamps_cli.report.sources import evaluations_frame
-    from gamps_cli.report.tables import METRIC_LABELS, fmt_ci, table1_frame, table1_wide
+    from gamps_cli.report.sources import evaluation_rows
+    from gamps_cli.report.tables import LONG_COLUMNS, METRIC_LABELS, fmt_ci, table1_rows, table1_wide
 
     g = globals_of(ctx)
     exp = get_experiment(experiment, g.experiments) if experiment else None
     store = g.store()
     env = exp.env if exp is not None else (gridworld_env or "gridworld")
-    evals = evaluations_frame(store, experiment=exp, env=env, n=n)  # an experiment: its datasets and its model fit
-    if exp is not None and not evals.empty:
-        evals = evals[evals["q"] == exp.q]
-    if evals.empty:
+    # an experiment: its datasets, its q and its model fit
+    evals, columns = evaluation_rows(store, experiment=exp, env=env, n=n, q=exp.q if exp is not None else None)
+    if not evals:
         raise NotFoundError(f"no {domain_info(env).env_id} evaluations in the store" + (f" with n = {n}" if n else "")
                             + (f" for experiment {exp.name!r}" if exp else "")
                             + ": run collect, fit-model and evaluate-gradient first")
-    long = table1_frame(evals)
+    long = table1_rows(evals, columns=columns)
     if fmt is TableFormat.csv:
-        long.to_csv(sys.stdout, index=False)
+        _csv(LONG_COLUMNS, [[r[c] for c in LONG_COLUMNS] for r in long])
     elif fmt is TableFormat.json:
-        sys.stdout.write(to_strict_json(long.to_dict(orient="records")) + "\n")
+        sys.stdout.write(to_strict_json(long) + "\n")
+    elif fmt is TableFormat.markdown:
+        sys.stdout.write(_pipe_table(*table1_wide(long)) + "\n")
     else:
-        wide = table1_wide(long)
-        if fmt is TableFormat.markdown:
-            sys.stdout.write(wide.to_markdown(index=False) if _has_tabulate() else _markdown(wide))
-            sys.stdout.write("\n")
-        else:
-            t = Table(title=f"Table 1 — {domain_info(env).env_id} (mean ± 95% CI over runs)")
-            for c in ("method", "N", "q", "model fit", "metric", "measured", "paper", "runs"):
-                t.add_column(c, justify="right" if c in ("N", "q", "runs") else "left")
-            for _, r in long.iterrows():
-                t.add_row(r["method"], str(r["n_trajectories"]), f"{r['q']:g}", r["model_fit"], METRIC_LABELS[r["metric"]],
-                          fmt_ci(r["mean"], r["ci95"]), fmt_ci(r["paper_mean"], r["paper_ci95"]), str(r["runs"]))
-            out.print(t)
+        t = Table(title=f"Table 1 — {domain_info(env).env_id} (mean ± 95% CI over runs)")
+        for c in ("method", "N", "q", "model fit", "metric", "measured", "paper", "runs"):
+            t.add_column(c, justify="right" if c in ("N", "q", "runs") else "left")
+        for r in long:
+            t.add_row(r["method"], str(r["n_trajectories"]), f"{r['q']:g}", r["model_fit"], METRIC_LABELS[r["metric"]],
+                      fmt_ci(r["mean"], r["ci95"]), fmt_ci(r["paper_mean"], r["paper_ci95"]), str(r["runs"]))
+        out.print(t)
 
 
-def _has_tabulate() -> bool:
+def _csv(columns, rows) -> None:
+    """CSV on stdout as pandas' ``to_csv(index=False)`` writes it: minimal quoting, "\\n"
+    line ends, floats as their shortest repr, NaN and None as empty fields."""
+    import csv
+    import math
+
+    def cell(v):
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return ""
+        return repr(float(v)) if isinstance(v, float) else v
+
+    w = csv.writer(sys.stdout, lineterminator="\n")
+    w.writerow(columns)
+    w.writerows([cell(v) for v in row] for row in rows)
+
+
+def _pipe_table(columns, rows) -> str:
+    """tabulate's pipe table of (columns, rows of values), as pandas' ``to_markdown(index=False)``
+    prints it, where tabulate is installed; else :func:`_markdown_rows`."""
     try:
-        import tabulate  # noqa: F401
+        import tabulate
     except ImportError:
-        return False
-    return True
+        return _markdown_rows(columns, rows)
+    return tabulate.tabulate(rows, headers=[str(c) for c in columns], tablefmt="pipe", showindex=False)
+
+
+def _markdown_rows(columns, rows) -> str:
+    """A plain markdown table of (columns, rows of values): ``str`` of each cell."""
+    lines = ["| " + " | ".join(map(str, columns)) + " |", "|" + "|".join("---" for _ in columns) + "|"]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
 
 
 def _markdown(df) -> str:
-    cols = [str(c) for c in df.columns]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for _, r in df.iterrows():
-        lines.append("| " + " | ".join(str(v) for v in r.tolist()) + " |")
-    return "\n".join(lines)
+    """:func:`_markdown_rows` of a DataFrame (without its index)."""
+    return _markdown_rows(list(df.columns), [r.tolist() for _, r in df.iterrows()])
 
 
 RunIdsArg = Annotated[Optional[list[int]], typer.Argument(help="Only these run ids (`gamps ls runs`) (default: every run the filters keep).", show_default=False)]

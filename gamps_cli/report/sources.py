@@ -10,6 +10,9 @@
 
 Filters are keyword arguments; an ``experiment`` (:class:`gamps_cli.config.Experiment`)
 selects what its grid would produce, whatever experiment name the rows were made under.
+
+pandas is imported where a frame is built: :func:`evaluation_rows` (the evaluations as
+plain dicts, what `gamps report table1` reads) and this module's import need none of it.
 """
 
 from __future__ import annotations
@@ -17,12 +20,12 @@ from __future__ import annotations
 import inspect
 import json
 import math
-from typing import Any, Iterable
-
-import numpy as np
-import pandas as pd
+from typing import TYPE_CHECKING, Any, Iterable
 
 from gamps_cli.errors import InvalidValueError, NotFoundError, UnknownEnvError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 SOURCES = ("evaluations", "runs", "iterations", "weights")
 """The sources :func:`load` knows."""
@@ -60,6 +63,8 @@ def runs_frame(store, *, experiment=None, env: str | None = None, algo: str | No
     ``run_ids`` keeps those ids (an unknown id is a :class:`NotFoundError`); ``status``
     (default "finished"; None or "all" for any).
     """
+    import pandas as pd
+
     runs = _select_runs(store, experiment=experiment, env=env, algo=algo, n=n, iterations=iterations,
                         run_ids=run_ids, status=status, seeds=seeds)
     base = pd.DataFrame([_run_record(r) for r in runs])
@@ -144,6 +149,8 @@ def grid_coverage(store, experiment, *, algo=None, n=None, iterations=None, seed
     """Per (algo, N) cell of an experiment's training grid: ``seeds`` (the grid's seed
     count) and ``finished`` (how many of its (config, seed) cells have a finished latest
     run in the store)."""
+    import pandas as pd
+
     from gamps_cli.report.coverage import grid_cells
 
     rows = grid_cells(store, experiment, algo=algo, n=n, iterations=iterations, seeds=seeds)
@@ -190,6 +197,9 @@ def _cell(value: Any) -> Any:
 def _run_summary(its: pd.DataFrame) -> pd.DataFrame:
     """Per run: final_return (at the last recorded k), best_return, best_k (first k of
     the best return), min_ess."""
+    import numpy as np
+    import pandas as pd
+
     cols = ["run_id", "final_return", "best_return", "best_k", "min_ess"]
     if its.empty:
         return pd.DataFrame(columns=cols)
@@ -209,6 +219,7 @@ def _run_summary(its: pd.DataFrame) -> pd.DataFrame:
 def _iteration_records(store, run_ids: list[int], *, with_details: bool) -> pd.DataFrame:
     """The iterations of these runs: run_id, k, return, ess (and with ``with_details``
     grad_norm, fit_loss, ``time_*`` and the flattened ``metrics``)."""
+    import pandas as pd
     import sqlalchemy as sa
 
     from gamps_cli.store import IterationRow
@@ -253,6 +264,8 @@ def iterations_frame(store, **filters) -> pd.DataFrame:
 
 def iterations_of(store, runs: pd.DataFrame) -> pd.DataFrame:
     """:func:`iterations_frame` of the runs of a :func:`runs_frame` (not read again)."""
+    import pandas as pd
+
     if runs.empty:
         return pd.DataFrame(columns=list(runs.columns) + list(ITERATION_COLUMNS))
     its = _iteration_records(store, runs["run_id"].tolist(), with_details=True)
@@ -267,32 +280,61 @@ EVALUATION_COLUMNS = ("evaluation_id", "model_id", "dataset_id", "env_id", "n_tr
                       "weighting", "q", "model_fit", "model_steps")
 
 
+def evaluation_rows(store, *, experiment=None, env: str | None = None, n: int | None = None,
+                    q: float | None = None) -> tuple[list[dict[str, Any]], list[str]]:
+    """(rows, columns) without pandas: the evaluations the filters keep, one dict per
+    evaluation (:meth:`Store.evaluation_records`: its model, dataset, how the model was
+    fitted -- ``model_fit``, "exact" when unrecorded -- ``model_steps`` and the metrics),
+    in evaluation id order; and every key any stored evaluation has (the columns of
+    :meth:`Store.evaluations_frame`), in order of appearance. ``experiment``: its datasets
+    (env, N, policy seed, seeds 0..runs-1) and, if it sets ``model_fit``, only models
+    fitted that way; ``env``: short name or id; ``n``: dataset size; ``q``: the models'
+    score-norm order."""
+    return _evaluations(store.evaluation_records(), experiment=experiment, env=env, n=n, q=q)
+
+
+def _evaluations(records: list[dict[str, Any]], *, experiment, env, n, q) -> tuple[list[dict[str, Any]], list[str]]:
+    columns = list(dict.fromkeys(k for r in records for k in r))
+    if not records:
+        return [], columns
+    env_id = _env_id(env) if env is not None else None
+    exp_env = _env_id(experiment.env) if experiment is not None else None
+    fit = experiment.extra.get("model_fit") if experiment is not None else None
+
+    def keep(e: dict[str, Any]) -> bool:
+        if env_id is not None and e["env_id"] != env_id:
+            return False
+        if n is not None and e["n_trajectories"] != n:
+            return False
+        if q is not None and e["q"] != q:
+            return False
+        if experiment is not None:
+            if not (e["env_id"] == exp_env and e["n_trajectories"] == experiment.n_trajectories
+                    and e["policy_seed"] == experiment.policy_seed and e["seed"] is not None
+                    and e["seed"] < experiment.runs):
+                return False
+            if fit is not None and e["model_fit"] != fit:
+                return False
+        return True
+
+    return [e for e in records if keep(e)], columns
+
+
 def evaluations_frame(store, *, experiment=None, env: str | None = None, n: int | None = None) -> pd.DataFrame:
-    """:meth:`Store.evaluations_frame` (one row per evaluation with its model, dataset and
-    metrics) plus ``model_fit`` (how the model was fitted, from its config; "exact" when
-    unrecorded) and ``model_steps``. ``experiment``: its datasets (env, N, policy seed,
-    seeds 0..runs-1) and, if it sets ``model_fit``, only models fitted that way; ``env``:
-    short name or id; ``n``: dataset size."""
-    evals = store.evaluations_frame()
-    if evals.empty:
+    """:func:`evaluation_rows` as a DataFrame: one row per evaluation kept (columns
+    :data:`EVALUATION_COLUMNS` first, then the metrics, typed as in
+    :meth:`Store.evaluations_frame`, which holds every stored evaluation)."""
+    import pandas as pd
+
+    records = store.evaluation_records()
+    if not records:
         return pd.DataFrame(columns=list(EVALUATION_COLUMNS))
-    configs = {m.id: (m.config or {}) for m in store.models()}
-    evals["model_fit"] = evals["model_id"].map(lambda i: configs.get(i, {}).get("model_fit", "exact"))
-    evals["model_steps"] = evals["model_id"].map(lambda i: configs.get(i, {}).get("model_steps"))
-    keep = pd.Series(True, index=evals.index)
-    if env is not None:
-        keep &= evals["env_id"] == _env_id(env)
-    if n is not None:
-        keep &= evals["n_trajectories"] == n
-    if experiment is not None:
-        keep &= ((evals["env_id"] == _env_id(experiment.env)) & (evals["n_trajectories"] == experiment.n_trajectories)
-                 & (evals["policy_seed"] == experiment.policy_seed) & (evals["seed"] < experiment.runs))
-        fit = experiment.extra.get("model_fit")
-        if fit is not None:
-            keep &= evals["model_fit"] == fit
-    front = [c for c in EVALUATION_COLUMNS if c in evals.columns]
-    out = evals[keep]
-    return out[front + [c for c in out.columns if c not in front]].reset_index(drop=True)
+    kept, columns = _evaluations(records, experiment=experiment, env=env, n=n, q=None)
+    ids = {e["evaluation_id"] for e in kept}
+    evals = pd.DataFrame(records, columns=columns)
+    front = [c for c in EVALUATION_COLUMNS if c in columns]
+    out = evals[evals["evaluation_id"].isin(ids).to_numpy()]
+    return out[front + [c for c in columns if c not in front]].reset_index(drop=True)
 
 
 # ---------------------------------------------------------------------------- weights
@@ -306,6 +348,8 @@ def weights_frame(store, *, experiment=None, n: int | None = None, q: float | No
     GAMPS weight, at the behaviour policy (rho = 1), on lower-area transitions (rows 2-4).
     ``experiment``: its datasets (env, its sizes or N, policy seed, seeds 0..runs-1) and
     its q; ``n``: dataset size; ``q``: score-norm order (default the experiment's, else 2)."""
+    import pandas as pd
+
     from gamps_cli.domains import domain_info, get_domain
     from gamps_cli.report.figures import weight_mass
 

@@ -1,10 +1,19 @@
-"""Table 1: model accuracy, Q error and gradient cosine per method (mean and 95% CI)."""
+"""Table 1: model accuracy, Q error and gradient cosine per method (mean and 95% CI).
+
+Plain lists and dicts (no pandas: `gamps report table1` is start-up-sensitive, pandas
+alone costs it ~0.4 s). :func:`table1_rows` is the aggregation; :func:`table1_frame` is
+the same rows as a DataFrame for the reports that want one (`report html`).
+"""
 
 from __future__ import annotations
 
-import pandas as pd
+import math
+from typing import TYPE_CHECKING, Any, Iterable
 
 from gamps_cli.report.stats import mean_ci
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 TABLE1_METRICS = ("accuracy", "q_mse", "cosine_oracle", "cosine_exact")
 METRIC_LABELS = {
@@ -23,48 +32,92 @@ PAPER_TABLE1 = {
     ("gamps", "cosine_oracle"): (1.000, 0.000),
 }
 METHOD_LABELS = {"ml": "ML", "gamps": "GAMPS"}
+METHOD_ORDER = {"ML": 0, "GAMPS": 1}
+"""Row order within a (N, q, model fit): ML, GAMPS, then any other method."""
+
+LONG_COLUMNS = ("method", "n_trajectories", "q", "model_fit", "metric", "mean", "ci95", "runs", "paper_mean", "paper_ci95")
+"""The columns of :func:`table1_rows` (the csv/json output of `gamps report table1`)."""
+
+
+def _missing(v: Any) -> bool:
+    """None or NaN: what a pandas groupby drops from its keys and ``isna`` calls missing."""
+    return v is None or v != v
+
+
+def _float(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def table1_rows(evals: Iterable[dict[str, Any]], *, columns: Iterable[str] | None = None,
+                confidence: float = 0.95) -> list[dict[str, Any]]:
+    """Long table: one dict per (method, N, q, model fit, metric) with the keys
+    :data:`LONG_COLUMNS`: mean, CI half-width and runs (:func:`mean_ci` of the metric over
+    the group's evaluations, non-finite values dropped) and the paper's value (NaN where
+    the paper has none).
+
+    ``evals``: evaluation dicts (:func:`gamps_cli.report.sources.evaluation_rows`) with
+    ``weighting``, ``n_trajectories``, ``q``, ``model_fit`` (absent: "exact") and the
+    metrics. ``columns``: the metric names the evaluations have (default: every key of
+    any of them); each metric of :data:`TABLE1_METRICS` among them gets a row per group,
+    even a group without values (mean NaN, 0 runs). Groups keep the order of their first
+    evaluation, evaluations their order within a group; an evaluation with a missing key
+    (None or NaN) is left out. Rows are ordered by N, q, model fit, then ML before GAMPS
+    before any other method (stable)."""
+    evals = list(evals)
+    names = set(columns) if columns is not None else {k for e in evals for k in e}
+    metrics = [m for m in TABLE1_METRICS if m in names]
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for e in evals:
+        key = (e["weighting"], e["n_trajectories"], e["q"], e.get("model_fit", "exact"))
+        if not any(_missing(k) for k in key):
+            groups.setdefault(key, []).append(e)
+    rows = []
+    for (weighting, n, q, fit), grp in groups.items():
+        for metric in metrics:
+            m, h, k = mean_ci([_float(e.get(metric)) for e in grp], confidence)
+            pm, ph = PAPER_TABLE1.get((weighting, metric), (math.nan, math.nan))
+            rows.append({"method": METHOD_LABELS.get(weighting, weighting), "n_trajectories": int(n), "q": float(q),
+                         "model_fit": fit, "metric": metric, "mean": m, "ci95": h, "runs": k, "paper_mean": pm,
+                         "paper_ci95": ph})
+    return sorted(rows, key=lambda r: (r["n_trajectories"], r["q"], r["model_fit"],
+                                       METHOD_ORDER.get(r["method"], len(METHOD_ORDER))))
 
 
 def table1_frame(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
-    """Long table: one row per (method, N, q, metric) with mean, CI half-width, runs and
-    the paper's value. ``evals`` is :meth:`Store.evaluations_frame` (gridworld rows)."""
-    rows = []
-    if evals.empty:
-        return pd.DataFrame(columns=["method", "n_trajectories", "q", "model_fit", "metric", "mean", "ci95", "runs", "paper_mean", "paper_ci95"])
-    if "model_fit" not in evals:
-        evals = evals.assign(model_fit="exact")
-    for (weighting, n, q, fit), grp in evals.groupby(["weighting", "n_trajectories", "q", "model_fit"], sort=False):
-        for metric in TABLE1_METRICS:
-            if metric not in grp:
-                continue
-            m, h, k = mean_ci(grp[metric].to_numpy(dtype=float), confidence)
-            pm, ph = PAPER_TABLE1.get((weighting, metric), (float("nan"), float("nan")))
-            rows.append({"method": METHOD_LABELS.get(weighting, weighting), "n_trajectories": int(n), "q": float(q),
-                         "model_fit": fit, "metric": metric, "mean": m, "ci95": h, "runs": k, "paper_mean": pm, "paper_ci95": ph})
-    order = {"ML": 0, "GAMPS": 1}
-    df = pd.DataFrame(rows)
-    return df.sort_values(by=["n_trajectories", "q", "model_fit", "method"], key=lambda c: c.map(order) if c.name == "method" else c,
-                          kind="stable").reset_index(drop=True)
+    """:func:`table1_rows` of a DataFrame of evaluations (:func:`evaluations_frame`, its
+    columns naming the metrics), as a DataFrame with the columns :data:`LONG_COLUMNS`."""
+    import pandas as pd
+
+    rows = table1_rows(evals.to_dict(orient="records"), columns=evals.columns, confidence=confidence) if len(evals) else []
+    return pd.DataFrame(rows, columns=list(LONG_COLUMNS))
 
 
 def fmt_ci(mean: float, half: float) -> str:
-    if pd.isna(mean):
+    """``mean ± half`` with three decimals; the mean alone without a half-width, "-"
+    without a mean (None or NaN)."""
+    if _missing(mean):
         return "-"
     digits = 3
-    if pd.isna(half):
+    if _missing(half):
         return f"{mean:.{digits}f}"
     return f"{mean:.{digits}f} ± {half:.{digits}f}"
 
 
-def table1_wide(df: pd.DataFrame) -> pd.DataFrame:
-    """One row per (method, N, q), one column per metric (``mean ± ci``) and its paper value."""
+def table1_wide(long: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]]:
+    """(columns, rows): one row per (method, N, q, model fit) of a :func:`table1_rows`
+    table, one column per metric (``mean ± ci``) and its paper value (where the paper
+    has one); the columns in the order they first appear, NaN in a row that lacks one."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in long:
+        groups.setdefault((r["method"], r["n_trajectories"], r["q"], r["model_fit"]), []).append(r)
     out = []
-    for (method, n, q, fit), grp in df.groupby(["method", "n_trajectories", "q", "model_fit"], sort=False):
-        row = {"method": method, "N": n, "q": q, "model fit": fit, "runs": int(grp["runs"].max())}
-        for _, r in grp.iterrows():
+    for (method, n, q, fit), grp in groups.items():
+        row = {"method": method, "N": n, "q": q, "model fit": fit, "runs": int(max(r["runs"] for r in grp))}
+        for r in grp:
             label = METRIC_LABELS[r["metric"]]
             row[label] = fmt_ci(r["mean"], r["ci95"])
-            if not pd.isna(r["paper_mean"]):
+            if not _missing(r["paper_mean"]):
                 row[f"{label} [paper]"] = fmt_ci(r["paper_mean"], r["paper_ci95"])
         out.append(row)
-    return pd.DataFrame(out)
+    columns = list(dict.fromkeys(c for row in out for c in row))
+    return columns, [[row.get(c, math.nan) for c in columns] for row in out]
