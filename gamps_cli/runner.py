@@ -53,7 +53,7 @@ from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains import data_rng, get_domain
 from gamps_cli.errors import GampsError, InvalidValueError
 from gamps_cli.store import DatasetRow, Lease, RunRow, Store
-from gamps_cli.train import Diverged, IterationRecord, TrainConfig, run_loop
+from gamps_cli.train import Diverged, IterationRecord, TrainConfig, failure_reason, run_loop  # noqa: F401 (failure_reason: cluster)
 from gamps_cli.workers import Worker
 from gamps_cli.workers import context as worker_context
 from gamps_cli.workers import stop_all as stop_workers
@@ -271,12 +271,6 @@ class _Heartbeat:
         self._thread.join()
 
 
-def failure_reason(e: BaseException) -> str:
-    """A run's failure reason for an exception raised while it started or ran."""
-    text = str(e) if isinstance(e, (GampsError, Diverged)) else f"{type(e).__name__}: {e}"
-    return text[:1000]
-
-
 class _WriteFailed(Exception):
     """Carries an exception of the parent's writing (not of the run) out of run_loop."""
 
@@ -400,32 +394,6 @@ def _execute_here(store: Store, jobs: list[Job], write, end, stop: _Stop) -> Non
 
 
 # ---------------------------------------------------------------------------- worker processes
-def _worker_main(conn, parent_pid: int) -> None:
-    """A worker: dies with its parent; leaves SIGINT/SIGTERM to the parent (which stops
-    it at an iteration boundary); runs the jobs it is sent, sending every iteration, then
-    the outcome, back through its own pipe (no lock shared with other workers)."""
-    _die_with_parent(parent_pid)
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, signal.SIG_IGN)
-    torch.set_num_threads(1)
-    conn.send(("ready",))
-    while True:
-        try:
-            job = conn.recv()
-        except EOFError:
-            return
-        if job is None:
-            return
-        cfg, batch, seed, run_id, checkpoint = job
-        try:
-            reason = run_loop(cfg, batch, seed, lambda rec, st: conn.send(("iteration", run_id, rec, st)), checkpoint)
-            msg = ("done", run_id, "finished", reason)
-        except Exception as e:
-            msg = ("done", run_id, "failed", failure_reason(e))
-        conn.send(msg)
-        conn.send(("ready",))
-
-
 def _execute_pool(store: Store, jobs: list[Job], workers: int, received, write_chunk, end, stop: _Stop,
                   started: list[Worker] | None = None) -> None:
     """The jobs in up to ``workers`` processes (``started`` first: workers started before

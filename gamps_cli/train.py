@@ -161,6 +161,14 @@ class Diverged(Exception):
     """A non-finite quantity in the loop; the run is recorded as failed with this reason."""
 
 
+def failure_reason(e: BaseException) -> str:
+    """A run's failure reason for an exception raised while it started or ran."""
+    from gamps_cli.errors import GampsError
+
+    text = str(e) if isinstance(e, (GampsError, Diverged)) else f"{type(e).__name__}: {e}"
+    return text[:1000]
+
+
 def iteration_generator(seed: int, k: int, stream: int) -> torch.Generator:
     """The generator of (run seed, iteration, stream): independent of how the run was split."""
     import torch

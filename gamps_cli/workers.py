@@ -5,8 +5,8 @@ thread pools or a database connection) whose start-up is mostly ``import torch``
 1.4 s here). ``gamps train --workers N`` starts its workers with :func:`start` as soon as
 its options are checked, so they import torch while this process imports it, plans the
 runs and collects the datasets, instead of after (issue 11: about 1 s less per grid on
-two cores). This module imports no torch; the worker's loop is
-:func:`gamps_cli.runner._worker_main`, imported in the worker.
+two cores). This module imports no torch, and a worker imports only what a run needs
+(torch and the training loop: no SQLAlchemy, pyarrow or pandas, ~0.4 s less each).
 """
 
 from __future__ import annotations
@@ -21,9 +21,37 @@ def context():
 
 
 def _entry(conn, parent_pid: int) -> None:
-    from gamps_cli.runner import _worker_main
+    """A worker: dies with its parent; leaves SIGINT/SIGTERM to the parent (which stops
+    it at an iteration boundary); runs the jobs it is sent, sending every iteration, then
+    the outcome, back through its own pipe (no lock shared with other workers)."""
+    import signal
 
-    _worker_main(conn, parent_pid)
+    from gamps_cli.cluster import die_with_parent
+
+    die_with_parent(parent_pid)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    import torch
+
+    from gamps_cli.train import failure_reason, run_loop
+
+    torch.set_num_threads(1)
+    conn.send(("ready",))
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        cfg, batch, seed, run_id, checkpoint = job
+        try:
+            reason = run_loop(cfg, batch, seed, lambda rec, st: conn.send(("iteration", run_id, rec, st)), checkpoint)
+            msg = ("done", run_id, "finished", reason)
+        except Exception as e:
+            msg = ("done", run_id, "failed", failure_reason(e))
+        conn.send(msg)
+        conn.send(("ready",))
 
 
 class Worker:

@@ -152,3 +152,18 @@ def test_received_iterations_are_stored_when_a_worker_dies(tmp_path, monkeypatch
     assert {o.run_id: stored.get(o.run_id, 0) for o in killed} == {o.run_id: received.get(o.run_id, 0) for o in killed}
     assert max(stored.values()) >= 11
     check_consistent(store)
+
+
+def test_a_worker_loads_torch_but_not_the_store_libraries():
+    """What a ready worker has mapped (its /proc/PID/maps): torch's libraries, and none of
+    SQLAlchemy's or pyarrow's compiled modules -- it imports only what a run needs."""
+    (w,) = local_workers.start(1)
+    try:
+        assert w.conn.poll(120) and w.conn.recv() == ("ready",)
+        with open(f"/proc/{w.process.pid}/maps") as f:
+            maps = f.read()
+        assert "/torch/lib/libtorch_cpu.so" in maps
+        assert "/sqlalchemy/" not in maps and "/pyarrow/" not in maps
+    finally:
+        w.stop()
+    assert not w.process.is_alive()
