@@ -172,6 +172,30 @@ def test_stage_help_says_what_it_reads_and_writes(cmd):
     assert f"gamps {' '.join(cmd)}" in out.replace("\n", " ")  # the example names the command
 
 
+def test_help_text_is_reflowed_from_the_docstring():
+    """Source line breaks inside a paragraph are joined (rich wraps the text), list items
+    and Reads/Writes/Prints start lines, and square brackets are not taken for markup."""
+    from gamps_cli.cli import reflow
+
+    doc = """First line
+    goes on.
+
+    Body text that was
+    wrapped at the source. Reads: a store. Writes: nothing.
+    - one item
+      continued
+    - two [[expect]] [x]
+
+    Example: gamps x
+    """
+    assert reflow(doc) == ("First line goes on.\n\nBody text that was wrapped at the source.\nReads: a store.\n"
+                           "Writes: nothing.\n- one item continued\n- two \\[\\[expect]] \\[x]\n\nExample: gamps x")
+    out = invoke(["check", "--help"], env={"COLUMNS": "200"}).output
+    assert "Each [[expect]] of the file selects rows of a source (evaluations, runs, iterations, weights)" in out
+    train = [ln.strip(" │") for ln in invoke(["train", "--help"], env={"COLUMNS": "200"}).output.splitlines()]
+    assert any(ln.startswith("Reads: experiments.toml, datasets in the store.") for ln in train), train[:20]
+
+
 # =========================================================================== end to end
 def test_end_to_end_creates_everything(e2e):
     loc, first = e2e

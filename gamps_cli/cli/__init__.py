@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+import re
 from typing import Annotated, Optional
 
 import typer
@@ -61,6 +63,34 @@ app.add_typer(_report.app, name="report")
 app.command("show")(_show.show)
 app.command("export")(_export.export)
 app.command("check")(_check.check)
+
+_SECTIONS = ("Reads:", "Writes:", "Prints:")
+
+
+def reflow(doc: str) -> str:
+    """A command's docstring as its --help text: each paragraph's source lines joined
+    into one (the terminal wraps it; typer keeps every source line break, which rich
+    then wraps again, leaving ragged half-lines), a list item (``- ``) per line, and
+    "Reads:", "Writes:" and "Prints:" each starting a line; square brackets shown as
+    written (typer renders help as rich markup, where ``[expect]`` is a style tag)."""
+    paragraphs = []
+    for para in inspect.cleandoc(doc).split("\n\n"):
+        lines: list[str] = []
+        for line in para.splitlines():
+            item = line.lstrip().startswith(("- ", "* "))
+            if lines and not item:
+                lines[-1] += " " + line.strip()
+            else:
+                lines.append(line.strip() if not item else line.rstrip())
+        text = "\n".join(lines)
+        for word in _SECTIONS:
+            text = text.replace(f". {word}", f".\n{word}")
+        paragraphs.append(re.sub(r"\[(?=[A-Za-z/@#\[])", r"\\[", text))
+    return "\n\n".join(paragraphs)
+
+
+for _info in app.registered_commands + _report.app.registered_commands:
+    _info.help = reflow(_info.help or inspect.getdoc(_info.callback) or "")
 
 
 def main() -> None:
