@@ -71,8 +71,11 @@ class ResumeError(GampsError):
     live process holds."""
 
 
-class WorkerError(RuntimeError):
-    """Worker processes that die before they run anything."""
+class WorkerError(GampsError):
+    """Worker processes that die before they run anything (reported as one line, exit
+    code 1: not bad input, but nothing a traceback of this process would explain)."""
+
+    exit_code = 1
 
 
 @dataclass(frozen=True)
@@ -478,7 +481,8 @@ def _execute_pool(store: Store, jobs: list[Job], workers: int, received, write_c
         elif code != 0 and not stop.requested:
             start_failures += 1
             if start_failures > WORKER_START_FAILURES:
-                raise WorkerError(f"worker processes die before running anything (last: exit code {code})")
+                raise WorkerError(f"worker processes die before running anything (last: exit code {code}): rerun with "
+                                  "--workers 1 to see the cause in this process")
 
     try:
         live.extend(Worker(ctx) for _ in range(n_live - len(live)))

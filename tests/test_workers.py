@@ -167,3 +167,38 @@ def test_a_worker_loads_torch_but_not_the_store_libraries():
     finally:
         w.stop()
     assert not w.process.is_alive()
+
+
+def _exit_at_once(conn, parent_pid: int) -> None:
+    raise SystemExit(3)
+
+
+class _DyingWorker(local_workers.Worker):
+    """A real worker process that exits (code 3) before it says it is ready."""
+
+    def __init__(self, ctx=None) -> None:
+        ctx = ctx if ctx is not None else local_workers.context()
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_exit_at_once, args=(child, os.getpid()), daemon=True)
+        self.process.start()
+        child.close()
+        self.job, self.stored, self.stopped = None, False, False
+
+
+def test_workers_that_die_before_running_anything_are_one_line_error(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from gamps_cli.cli import app
+
+    monkeypatch.setattr(runner_mod, "Worker", _DyingWorker)
+    monkeypatch.setattr(local_workers, "Worker", _DyingWorker)
+    env = {"GAMPS_DB": None, "GAMPS_HOME": None, "GAMPS_EXPERIMENTS": None}
+    r = CliRunner().invoke(app, ["--home", str(tmp_path), "--db", f"sqlite:///{tmp_path / 'gamps.db'}", "train",
+                                 "-a", "gamps", "--env", "gridworld", "-n", "20", "-k", "2", "--seeds", "2",
+                                 "--workers", "2"], env=env)
+    assert r.exit_code == 1, r.output
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: worker processes die before running anything (last: "
+                                                   "exit code 3): rerun with --workers 1"), r.stderr
+    assert "Traceback" not in r.output
+    assert {run.status for run in open_store(tmp_path).runs()} == {"interrupted"}
