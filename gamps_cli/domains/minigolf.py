@@ -122,7 +122,8 @@ class MinigolfDomain(Domain):
         m_np = m.numpy()
         x0 = np.repeat(_scalar(batch.obs_NT)[m_np], M)  # [B * M]
         K = x0.shape[0]
-        a0 = pol.sample_with(x0, torch.randn((K, 1), generator=generator, dtype=torch.float64).numpy()[:, 0])
+        with np.errstate(over="ignore", invalid="ignore"):  # as torch: inf / nan actions, silently
+            a0 = pol.sample_with(x0, torch.randn((K, 1), generator=generator, dtype=torch.float64).numpy()[:, 0])
         noise = draw_rollout_noise(model, 1, K, 1, H, generator)
         ret = rollout_returns(step, pol, x0, a0, noise["model"].numpy().reshape(H, K),
                               noise["policy"].numpy().reshape(H, K), gamma=self.gamma, horizon=H)
@@ -154,8 +155,9 @@ class MinigolfDomain(Domain):
         x = mg.sample_initial(generator, (n,)).numpy()
         eps = mg.sample_noise(generator, (H, n)).numpy()
         z = torch.randn((H, n, 1), generator=generator, dtype=torch.float64).numpy()[..., 0]
-        ret = rollout_returns(mg.next_state_np, pol, x, pol.sample_with(x, z[0]), eps, z[1:], gamma=self.gamma,
-                              horizon=H)
+        with np.errstate(over="ignore", invalid="ignore"):  # as torch: inf / nan actions, silently
+            a = pol.sample_with(x, z[0])
+        ret = rollout_returns(mg.next_state_np, pol, x, a, eps, z[1:], gamma=self.gamma, horizon=H)
         return float(ret.mean())
 
 
