@@ -145,9 +145,9 @@ def plain_markdown(wide: pd.DataFrame) -> str:
 
 def reference_markdown(wide: pd.DataFrame) -> str:
     """pandas' to_markdown where tabulate is installed, else the plain table."""
-    try:
-        import tabulate  # noqa: F401
-    except ImportError:
+    import importlib.util
+
+    if importlib.util.find_spec("tabulate") is None:
         return plain_markdown(wide)
     return wide.to_markdown(index=False) + "\n"
 

@@ -294,6 +294,7 @@ def evaluation_rows(store, *, experiment=None, env: str | None = None, n: int | 
 
 
 def _evaluations(records: list[dict[str, Any]], *, experiment, env, n, q) -> tuple[list[dict[str, Any]], list[str]]:
+    """:func:`evaluation_rows` of these store records (the filters of every evaluation source)."""
     columns = list(dict.fromkeys(k for r in records for k in r))
     if not records:
         return [], columns
