@@ -1,6 +1,14 @@
 """Minigolf (SPEC §3) as a domain: RBF Gaussian policy, batched collection, Monte Carlo Q
 and evaluation, and its model class (the rectified linear-Gaussian model) with the true
-dynamics behind the same interface."""
+dynamics behind the same interface.
+
+Q, V and the evaluation draw their random numbers with torch, exactly as the generic
+:func:`gamps_cli.value.rollout_q` does (the same generator calls, order and shapes: the
+streams and the common random numbers are those of the torch code), and do the
+arithmetic in numpy (:func:`rollout_returns`, :class:`NumpyRBFPolicy`, the ``*_np``
+physics of :mod:`envs.minigolf`): on arrays of a few hundred to a few thousand entries,
+torch's per-operation overhead was 2-3x numpy's (issue 11). Per rollout the numbers are
+``rollout_q``'s (tests/test_minigolf_numpy.py)."""
 
 from __future__ import annotations
 
