@@ -45,6 +45,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from gamps_cli.value import cumsum_t, derived
+
 __all__ = [
     "BASELINES",
     "discounts",
@@ -92,6 +94,24 @@ def _masked(x: torch.Tensor, mask: torch.Tensor, name: str) -> torch.Tensor:
         )
     m = mask if x.dim() == 2 else mask.unsqueeze(-1)
     return torch.where(m, x, torch.zeros((), dtype=DTYPE, device=x.device))
+
+
+def discounts_np(T: int, gamma: float) -> np.ndarray:
+    """``gamma^t``, ``t = 0 .. T-1`` (numpy float64)."""
+    return float(gamma) ** np.arange(int(T), dtype=np.float64)
+
+
+def discounted_mask(mask_NT: torch.Tensor, gamma: float) -> np.ndarray:
+    """``gamma^t mask[i, t]`` as a read-only numpy ``[N, T]`` array (cached per mask tensor):
+    ``disc * mask * x`` is then ``disc * x`` exactly on real steps, one contiguous product
+    instead of a broadcast one over rows of length T."""
+    def make():
+        m = _np_bool_mask(mask_NT)
+        out = np.where(m, discounts_np(m.shape[1], gamma), 0.0)
+        out.flags.writeable = False
+        return out
+
+    return derived((mask_NT,), ("discounted_mask", float(gamma)), make) if isinstance(mask_NT, torch.Tensor) else make()
 
 
 def _np(x) -> np.ndarray:
@@ -165,20 +185,37 @@ def per_decision_weights(logratio_NT: torch.Tensor, mask_NT: torch.Tensor) -> to
     ``exp``. Padding positions are set to 0.
     """
     mask = _np_bool_mask(mask_NT)
-    lr = _np_masked(logratio_NT, mask, "logratio_NT")
     with np.errstate(over="ignore", invalid="ignore"):  # inf / nan weights are the caller's to judge, as in torch
-        return torch.from_numpy(np.where(mask, np.exp(np.cumsum(lr, axis=1)), 0.0))
+        return torch.from_numpy(np.where(mask, np.exp(_log_rho(logratio_NT, mask_NT, mask)), 0.0))
 
 
 def trajectory_weights(logratio_NT: torch.Tensor, mask_NT: torch.Tensor) -> torch.Tensor:
     """Whole-trajectory importance weights ``rho_i = exp(sum_t mask[i,t] logratio[i,t])``.
 
     Shape ``[N]``; the product of the per-step ratios over the valid steps of each
-    trajectory (1 for an empty trajectory).
+    trajectory (1 for an empty trajectory): the last column of the per-decision
+    log-weights (the same time-ordered sums).
     """
     mask = _np_bool_mask(mask_NT)
+    log_rho = _log_rho(logratio_NT, mask_NT, mask)
+    if log_rho.shape[1] == 0:
+        return torch.ones(log_rho.shape[0], dtype=DTYPE)
     with np.errstate(over="ignore", invalid="ignore"):
-        return torch.from_numpy(np.exp(_np_masked(logratio_NT, mask, "logratio_NT").sum(axis=1)))
+        return torch.from_numpy(np.exp(log_rho[:, -1]))
+
+
+def _log_rho(logratio_NT, mask_NT, mask: np.ndarray) -> np.ndarray:
+    """``cumsum_t`` of the masked log ratios (read-only; cached per pair of tensors: the
+    loop asks for the trajectory and the per-decision weights of the same log ratios)."""
+    def make():
+        out = _np_masked(logratio_NT, mask, "logratio_NT")
+        out = cumsum_t(out, out)
+        out.flags.writeable = False
+        return out
+
+    if isinstance(logratio_NT, torch.Tensor) and isinstance(mask_NT, torch.Tensor):
+        return derived((logratio_NT, mask_NT), ("log_rho",), make)
+    return make()
 
 
 def ess(rho_N: torch.Tensor) -> torch.Tensor:
@@ -210,10 +247,10 @@ def mvg_coefficients(
     """
     mask = _np_bool_mask(mask_NT)
     N, T = mask.shape
-    rho = _np_masked(rho_NT, mask, "rho_NT")
-    q = _np_masked(q_NT, mask, "q_NT")
-    disc = float(gamma) ** np.arange(T, dtype=np.float64)
-    return torch.from_numpy(disc * rho * q / max(N, 1))
+    c = np.multiply(discounted_mask(mask_NT, gamma), _np_masked(rho_NT, mask, "rho_NT"))
+    c *= _np_masked(q_NT, mask, "q_NT")
+    c /= max(N, 1)
+    return torch.from_numpy(c)
 
 
 def mvg(

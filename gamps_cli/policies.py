@@ -8,11 +8,12 @@ batched over any leading shape of observations and actions. Scores are closed-fo
 from __future__ import annotations
 
 import math
-import weakref
 from abc import ABC, abstractmethod
 
 import numpy as np
 import torch
+
+from gamps_cli.value import derived
 
 DTYPE = torch.float64
 
@@ -70,25 +71,19 @@ class Policy(ABC):
         return coeff.reshape(-1).to(DTYPE) @ s
 
 
-_FLAT_CACHE: dict[tuple[int, int, int, int], tuple] = {}
-
-
 def _flat_index(obs: torch.Tensor, act: torch.Tensor, n_states: int, n_actions: int) -> np.ndarray:
-    """:meth:`TabularSoftmaxPolicy.flat_index`, cached by the tensors' identity and version
-    (weak references: a freed tensor's id reused by another is not a hit)."""
-    key = (id(obs), id(act), n_states, n_actions)
-    hit = _FLAT_CACHE.get(key)
-    if hit is not None and hit[0]() is obs and hit[1]() is act and hit[2] == (obs._version, act._version):
-        return hit[3]
-    o, a = obs.numpy().astype(np.int64), act.numpy().astype(np.int64)
-    if o.size and (o.min() < 0 or o.max() >= n_states or a.min() < 0 or a.max() >= n_actions):
-        raise IndexError(f"states must be in 0..{n_states - 1} and actions in 0..{n_actions - 1}")
-    flat = o * n_actions + a
-    flat.flags.writeable = False
-    if len(_FLAT_CACHE) >= 8:
-        _FLAT_CACHE.clear()
-    _FLAT_CACHE[key] = (weakref.ref(obs), weakref.ref(act), (obs._version, act._version), flat)
-    return flat
+    """:meth:`TabularSoftmaxPolicy.flat_index`, cached by the tensors' identity and version."""
+    def make():
+        o, a = np.asarray(obs).astype(np.int64), np.asarray(act).astype(np.int64)
+        if o.size and (o.min() < 0 or o.max() >= n_states or a.min() < 0 or a.max() >= n_actions):
+            raise IndexError(f"states must be in 0..{n_states - 1} and actions in 0..{n_actions - 1}")
+        flat = o * n_actions + a
+        flat.flags.writeable = False
+        return flat
+
+    if isinstance(obs, torch.Tensor) and isinstance(act, torch.Tensor):
+        return derived((obs, act), ("flat_index", n_states, n_actions), make)
+    return make()
 
 
 class TabularSoftmaxPolicy(Policy):
@@ -115,7 +110,10 @@ class TabularSoftmaxPolicy(Policy):
             self._fixed_rows = self.fixed >= 0
             self._fixed_onehot = torch.nn.functional.one_hot(self.fixed.clamp_min(0), self.n_actions).to(DTYPE)
             self._fixed_rows_np = self._fixed_rows.numpy()
-        self._tables: tuple[int, np.ndarray, np.ndarray] | None = None
+            self._fixed_idx_np = np.flatnonzero(self._fixed_rows_np)
+            self._fixed_pi_np = self._fixed_onehot.numpy()[self._fixed_idx_np]
+            self._fixed_logpi_np = np.where(self._fixed_pi_np > 0, 0.0, -np.inf)
+        self._tables: tuple | None = None
 
     def with_params(self, theta: torch.Tensor) -> "TabularSoftmaxPolicy":
         """A copy at ``theta`` (``[S * A]`` or ``[S, A]``) sharing the fixed rows (they are
@@ -125,36 +123,53 @@ class TabularSoftmaxPolicy(Policy):
             raise ValueError(f"theta has {theta.numel()} entries, expected {self.n_states * self.n_actions}")
         new = object.__new__(TabularSoftmaxPolicy)
         new.__dict__.update(self.__dict__)
-        new.theta = theta.reshape(-1).clone()
+        if theta.requires_grad:
+            new.theta = theta.reshape(-1).clone()
+        else:  # the same copy without torch's dispatcher (the training loop makes two per iteration)
+            new.theta = torch.from_numpy(theta.numpy().reshape(-1).copy())
         new._tables = None
         return new
 
-    def tables_np(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(pi(a | s), log pi(a | s))`` as read-only numpy ``[S, A]`` arrays: :meth:`probs`
-        and :meth:`log_table` (the same formulas, max-subtracted, in numpy: equal to
-        rounding), computed once per value of ``theta`` (an in-place change of ``theta``
-        bumps its version and recomputes them). Without autograd."""
+    def probs_np(self) -> np.ndarray:
+        """``pi(a | s)`` as a read-only numpy ``[S, A]`` array: :meth:`probs` (the same
+        max-subtracted formula in numpy: equal to rounding), computed once per value of
+        ``theta`` (an in-place change of ``theta`` bumps its version and recomputes it).
+        Without autograd."""
+        return self._np_tables()[1]
+
+    def log_probs_np(self) -> np.ndarray:
+        """``log pi(a | s)``, read-only numpy ``[S, A]``: :meth:`log_table` (as :meth:`probs_np`)."""
+        cached = self._np_tables()
+        if cached[2] is None:
+            _, _, _, z, total = cached
+            logpi = z - np.log(total)
+            if self.fixed is not None:
+                logpi[self._fixed_idx_np] = self._fixed_logpi_np
+            logpi.flags.writeable = False
+            cached = self._tables = (cached[0], cached[1], logpi, z, total)
+        return cached[2]
+
+    def _np_tables(self) -> tuple:
+        """``(theta version, pi, log pi or None, max-subtracted logits, their exp sums)``."""
         version = self.theta._version
         cached = self._tables
         if cached is None or cached[0] != version:
-            z = self.theta.detach().numpy().reshape(self.n_states, self.n_actions)
+            theta = self.theta.detach() if self.theta.requires_grad else self.theta
+            z = theta.numpy().reshape(self.n_states, self.n_actions)
             z = z - z.max(-1, keepdims=True)
             ez = np.exp(z)
             total = ez.sum(-1, keepdims=True)
-            pi, logpi = ez / total, z - np.log(total)
+            pi = np.divide(ez, total, out=ez)
             if self.fixed is not None:
-                rows = self._fixed_rows_np
-                onehot = self._fixed_onehot.numpy()[rows]
-                pi[rows] = onehot
-                logpi[rows] = np.where(onehot > 0, 0.0, -np.inf)
-            pi.flags.writeable = logpi.flags.writeable = False
-            cached = self._tables = (version, pi, logpi)
-        return cached[1], cached[2]
+                pi[self._fixed_idx_np] = self._fixed_pi_np
+            pi.flags.writeable = False
+            cached = self._tables = (version, pi, None, z, total)
+        return cached
 
     def score_norm_table_np(self, q: float = 2.0) -> np.ndarray:
         """``|| onehot(a) - pi(. | s) ||_q`` (the norm of the score of (s, a) over all
         parameters) for every (s, a), numpy ``[S, A]``; 0 in fixed states."""
-        pi, _ = self.tables_np()
+        pi = self.probs_np()
         rows = np.eye(self.n_actions)[None, :, :] - pi[:, None, :]  # [S, A, A]
         if math.isinf(q):
             table = np.abs(rows).max(-1)
@@ -228,9 +243,9 @@ class TabularSoftmaxPolicy(Policy):
                 out = torch.where(self._fixed_rows[:, None], torch.zeros_like(out), out)
             return out.reshape(-1)
         key = self.flat_index(obs, act).reshape(-1)
-        C = np.bincount(key, weights=coeff.reshape(-1).to(DTYPE).numpy(), minlength=self.n_params)
+        C = np.bincount(key, weights=coeff.numpy().reshape(-1).astype(np.float64, copy=False), minlength=self.n_params)
         C = C.reshape(self.n_states, self.n_actions)
-        out = C - self.tables_np()[0] * C.sum(-1, keepdims=True)
+        out = C - self.probs_np() * C.sum(-1, keepdims=True)
         if self.fixed is not None:
             out[self._fixed_rows_np] = 0.0
         return torch.from_numpy(out.reshape(-1))

@@ -9,9 +9,16 @@ given as movement effects (the gridworld's: ``P[s, a, s'] = sum_m E[s, a, m] 1[s
 move(s, m)]``, with ``E`` the effect probabilities, shared by all states for the effect
 model): no ``[S, A, S]`` tensor, a few small numpy calls (the training loop's Q and
 return, every iteration).
+
+Two helpers of the batched estimators (:mod:`gamps_cli.gradients`, whose module has no
+loop) live here too: :func:`cumsum_t`, the cumulative sum over time steps as one
+vectorised add per step, and :func:`derived`, a small cache of what a loop derives from
+its batch's tensors every iteration.
 """
 
 from __future__ import annotations
+
+import weakref
 
 import numpy as np
 import torch
@@ -57,15 +64,32 @@ def expected_return(
     return mu_S @ V
 
 
+_FLAT_MOVES: dict[tuple, np.ndarray] = {}
+
+
+def _flat_moves(move_SM: np.ndarray) -> np.ndarray:
+    """``s * S + move(s, m)``, ``[S M]`` (cached by the table's contents)."""
+    key = (move_SM.shape, move_SM.dtype.str, move_SM.tobytes())
+    flat = _FLAT_MOVES.get(key)
+    if flat is None:
+        S = move_SM.shape[0]
+        flat = (np.arange(S)[:, None] * S + move_SM).reshape(-1)
+        if len(_FLAT_MOVES) >= 8:
+            _FLAT_MOVES.clear()
+        _FLAT_MOVES[key] = flat
+    return flat
+
+
 def _effect_v(move_SM: np.ndarray, effects: np.ndarray, R_SA: np.ndarray, pi_SA: np.ndarray, gamma: float
               ) -> np.ndarray:
     """``V^{pi}`` of effect dynamics: ``(I - gamma P_pi) V = r_pi`` with
     ``P_pi[s, s'] = sum_m (sum_a pi(a|s) E[s, a, m]) 1[s' = move(s, m)]``."""
     S = move_SM.shape[0]
     pe = pi_SA @ effects if effects.ndim == 2 else np.einsum("sa,sam->sm", pi_SA, effects)  # [S, M]
-    flat = (np.arange(S)[:, None] * S + move_SM).reshape(-1)
-    P_pi = np.bincount(flat, weights=pe.reshape(-1), minlength=S * S).reshape(S, S)
-    return np.linalg.solve(np.eye(S) - gamma * P_pi, (pi_SA * R_SA).sum(-1))
+    A = np.bincount(_flat_moves(move_SM), weights=pe.reshape(-1), minlength=S * S).reshape(S, S)
+    A *= -gamma
+    A.flat[:: S + 1] += 1.0  # I - gamma P_pi
+    return np.linalg.solve(A, (pi_SA * R_SA).sum(-1))
 
 
 def effect_values(move_SM: np.ndarray, effects: np.ndarray, R_SA: np.ndarray, pi_SA: np.ndarray, gamma: float
@@ -141,3 +165,48 @@ def rollout_q(policy, model, obs_B: torch.Tensor, act_B: torch.Tensor, *, rollou
             x = x_next[..., None]
             a = policy.sample_with(x, noise["policy"][h])
     return ret.mean(-1)
+
+
+# --------------------------------------------------------------------------- batched helpers
+
+
+def cumsum_t(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``np.cumsum(x, axis=1)`` (float64; into ``out`` if given, which may be ``x``) of a
+    ``[N, T, ...]`` array: the same sums in the same order (``c_t = c_{t-1} + x_t``), as
+    one vectorised add per time step over all trajectories when T is short, 3-4x faster
+    than numpy's accumulate (an inner loop of length T per trajectory) at N = 1000, T = 7."""
+    N, T = x.shape[0], x.shape[1]
+    if T > 64 or N < 4 * T:
+        return np.cumsum(x, axis=1, dtype=np.float64, out=out)
+    if out is None:
+        out = np.array(x, dtype=np.float64, copy=True)
+    elif out is not x:
+        np.copyto(out, x)
+    add = np.add
+    for t in range(1, T):
+        add(out[:, t - 1], out[:, t], out[:, t])
+    return out
+
+
+_DERIVED: dict[tuple, tuple] = {}
+
+
+def derived(tensors: tuple[torch.Tensor, ...], tag: tuple, fn):
+    """``fn()``, cached for the last few ``(tensors, tag)``: a pure function of the tensors'
+    contents (and of ``tag``), recomputed when one of them is another object or was modified
+    in place through torch (its version counter moved; writes through a numpy view of the
+    tensor are not seen). Weak references: a freed tensor whose id is reused is not a hit.
+    What a training loop derives from its (immutable) batch every iteration."""
+    key = tuple(id(t) for t in tensors) + tag
+    versions = tuple(t._version for t in tensors)
+    hit = _DERIVED.get(key)
+    if hit is not None and hit[1] == versions and all(r() is t for r, t in zip(hit[0], tensors)):
+        return hit[2]
+    value = fn()
+    if len(_DERIVED) >= 16:  # forget the entries of freed tensors, then everything if still full
+        for k in [k for k, (refs, _, _) in _DERIVED.items() if any(r() is None for r in refs)]:
+            del _DERIVED[k]
+        if len(_DERIVED) >= 16:
+            _DERIVED.clear()
+    _DERIVED[key] = (tuple(weakref.ref(t) for t in tensors), versions, value)
+    return value

@@ -17,7 +17,7 @@ import torch
 
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.errors import InvalidValueError
-from gamps_cli.gradients import _np, ess, per_decision_weights, trajectory_weights
+from gamps_cli.gradients import _np, cumsum_t, discounted_mask, ess, per_decision_weights, trajectory_weights
 from gamps_cli.policies import Policy, TabularSoftmaxPolicy
 
 WEIGHTINGS = ("ml", "gamps")
@@ -58,7 +58,7 @@ def log_ratios(policy: Policy, batch: TrajectoryBatch) -> torch.Tensor:
     """``log pi(a|s) - log pi_b(a|s)`` per step, zero on padding (a tabular policy: its
     ``log pi`` table read at the data's pairs, in numpy)."""
     if isinstance(policy, TabularSoftmaxPolicy) and not policy.theta.requires_grad:
-        logpi = policy.tables_np()[1].reshape(-1)[policy.flat_index(batch.obs_NT, batch.act_NT)]
+        logpi = policy.log_probs_np().reshape(-1)[policy.flat_index(batch.obs_NT, batch.act_NT)]
         return torch.from_numpy(np.where(batch.mask_NT.numpy(), logpi - batch.logp_b_NT.numpy(), 0.0))
     lr = policy.log_prob(batch.obs_NT, batch.act_NT) - batch.logp_b_NT
     return torch.where(batch.mask_NT, lr, torch.zeros_like(lr))
@@ -90,11 +90,12 @@ def gradient_aware_weights(
     if isinstance(policy, TabularSoftmaxPolicy):
         # The norm depends on (s, a) only: a table of S x A norms read at the data's pairs
         # (the same numbers as the per-sample call, at a fraction of its cost), in numpy.
-        mask = batch.mask_NT.numpy()
         norms = policy.score_norm_table_np(q).reshape(-1)[policy.flat_index(batch.obs_NT, batch.act_NT)]
-        cum = np.cumsum(np.where(mask, norms, 0.0), axis=1)
-        disc = float(gamma) ** np.arange(batch.horizon, dtype=np.float64)
-        return torch.from_numpy(disc * _np(rho) * cum * mask)
+        cum = np.where(batch.mask_NT.numpy(), norms, 0.0)
+        cum = cumsum_t(cum, cum)
+        w = np.multiply(discounted_mask(batch.mask_NT, gamma), _np(rho))  # gamma^t rho, 0 on padding
+        w *= cum
+        return torch.from_numpy(w)
     mask = batch.mask_NT
     norms = policy.score_norm(batch.obs_NT, batch.act_NT, q)
     norms = torch.where(mask, norms, torch.zeros_like(norms))

@@ -116,12 +116,12 @@ class GridworldDomain(Domain):
     def q_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
         """Exact DP under the model (numpy, :func:`~gamps_cli.value.effect_values`), read at
         the data's (s, a)."""
-        q_SA, _ = effect_values(self.layout.MOVE, model.effect_probs_np(), gw.REWARD, policy.tables_np()[0], self.gamma)
+        q_SA, _ = effect_values(self.layout.MOVE, model.effect_probs_np(), gw.REWARD, policy.probs_np(), self.gamma)
         return torch.from_numpy(q_SA.reshape(-1)[policy.flat_index(batch.obs_NT, batch.act_NT)])
 
     def v_values(self, policy, model, batch, generator=None, settings: dict | None = None) -> torch.Tensor:
         """``V_hat(s) = sum_a pi(a|s) Q_hat(s, a)`` under the model (exact), at the data's states."""
-        _, v_S = effect_values(self.layout.MOVE, model.effect_probs_np(), gw.REWARD, policy.tables_np()[0], self.gamma)
+        _, v_S = effect_values(self.layout.MOVE, model.effect_probs_np(), gw.REWARD, policy.probs_np(), self.gamma)
         return torch.from_numpy(v_S[batch.obs_NT.numpy()])
 
     def evaluation_metrics(self, policy, model, train, validation, *, q, generator=None, settings=None):
@@ -133,7 +133,7 @@ class GridworldDomain(Domain):
     def evaluate_return(self, policy, generator=None, settings: dict | None = None) -> float:
         """Exact J from the initial distribution (DP on the true dynamics, numpy:
         :func:`~gamps_cli.value.effect_return`)."""
-        return effect_return(self.layout.MOVE, self.layout.EFFECT_PROBS, gw.REWARD, policy.tables_np()[0],
+        return effect_return(self.layout.MOVE, self.layout.EFFECT_PROBS, gw.REWARD, policy.probs_np(),
                              gw.INITIAL_DIST, self.gamma)
 
     # Exact quantities (tabular only), built once per domain (every iteration reads them).
@@ -189,7 +189,7 @@ class GridworldEffectModel(TransitionModel):
 
     def effect_probs_np(self) -> np.ndarray:
         """``p_hat(m | a)`` in numpy, ``[A, M]``."""
-        return softmax_np(self.W.detach().numpy())
+        return softmax_np((self.W.detach() if self.W.requires_grad else self.W).numpy())
 
     def transition_tensor(self) -> torch.Tensor:
         """``P_hat[s, a, s']`` for DP (goal absorbing, as in the geometry)."""
@@ -351,8 +351,8 @@ def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, 
     # The moments scaled by 1 / (1 - b): m' = m / (1 - b1), v' = v / (1 - b2), so that
     # m' = b1 m' + g and v' = b2 v' + g^2; Adam's step
     # lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps) is then m' / (k1_t sqrt(v') + k2_t).
-    mv, gg = np.zeros((2, AM)), np.empty((2, AM))  # (m', v'); (g, g^2)
-    m_, v_, g, g2 = mv[0], mv[1], gg[0], gg[1]
+    mv, gg = np.zeros(2 * AM), np.empty(2 * AM)  # (m', v'); (g, g^2), flat: 1-d calls are the cheapest
+    m_, v_, g, g2 = mv[:AM], mv[AM:], gg[:AM], gg[AM:]
     decay, k1, k2 = _adam_rows(int(steps), float(lr), (float(betas[0]), float(betas[1])), float(eps), AM)
     u = np.empty(AM)
     # The calls' fixed cost is the fit's cost: ufuncs bound to locals, outputs passed
@@ -384,18 +384,19 @@ def adam_effect_fit(w: np.ndarray, a: np.ndarray, C: np.ndarray, *, steps: int, 
 
 @functools.lru_cache(maxsize=16)
 def _adam_rows(steps: int, lr: float, betas: tuple[float, float], eps: float, n: int
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
     """The per-step constants of :func:`adam_effect_fit` (read-only): the moments' decay
-    ``[2, n]`` and the rows ``k1_t``, ``k2_t`` ``[steps, n]``."""
+    ``[2 n]`` (flat) and the rows ``k1_t``, ``k2_t``, as lists of ``steps`` row views (the
+    loop then creates no view)."""
     b1, b2 = betas
     t = np.arange(1, steps + 1, dtype=np.float64)
     step_t = lr / (1.0 - b1**t) * (1.0 - b1)
-    decay = np.repeat([[b1], [b2]], n, axis=1)
+    decay = np.repeat([b1, b2], n)
     k1 = np.repeat((math.sqrt(1.0 - b2) / (np.sqrt(1.0 - b2**t) * step_t))[:, None], n, axis=1)
     k2 = np.repeat((eps / step_t)[:, None], n, axis=1)
     for x in (decay, k1, k2):
         x.flags.writeable = False
-    return decay, k1, k2
+    return decay, list(k1), list(k2)
 
 
 def _adam_effect_fit_stable(w, onehot, C, *, steps, lr, betas, eps) -> tuple[np.ndarray, float]:
