@@ -115,7 +115,33 @@ def main() -> None:
     except typer_exc.Abort:
         sys.stderr.write("aborted\n")
         sys.exit(1)
-    sys.exit(rv if isinstance(rv, int) else 0)
+    exit_now(rv if isinstance(rv, int) else 0)
+
+
+def exit_now(code: int) -> None:
+    """End a command that has loaded torch without the interpreter's teardown: its
+    finalisation (torch's modules and C++ registrations) takes 0.3-0.8 s of every such
+    command on this machine, longer than most commands' work (issue 11). What a normal
+    exit does that matters is done first: the atexit handlers (they close the store, so
+    SQLite checkpoints its WAL into the database file; end worker processes; flush
+    logging), then stdout and stderr are flushed. Everything the command stores is
+    committed before it returns. A normal exit where torch is not loaded (nothing to
+    gain) or a non-daemon thread still runs (it would be waited for)."""
+    import atexit
+    import os
+    import sys
+    import threading
+
+    others = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    if "torch" not in sys.modules or others:
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`gamps ... | head`): nothing more to say
+            pass
+    os._exit(code)
 
 
 _TYPE_WORDS = {"is not a valid int.": "is not a valid integer (a whole number, e.g. 1000).",

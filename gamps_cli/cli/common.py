@@ -40,9 +40,12 @@ class Globals:
 
     def store(self):
         if self._store is None:
+            import atexit
+
             from gamps_cli.store import Store
 
             self._store = Store.open(self.db, self.home)
+            atexit.register(self._store.close)  # before cli.exit_now's os._exit, as at a normal exit
         return self._store
 
 

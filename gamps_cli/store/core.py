@@ -155,6 +155,11 @@ class Store:
                                      expire_on_commit=False)
         self._check_schema()
 
+    def close(self) -> None:
+        """Close the pooled connections (SQLite then checkpoints its WAL into the database
+        file); the Store opens new ones if used again."""
+        self.engine.dispose()
+
     @classmethod
     def open(cls, db: str | None = None, home: str | os.PathLike | None = None) -> "Store":
         url, home_path = resolve_location(db, home)

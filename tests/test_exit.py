@@ -1,0 +1,67 @@
+"""How a `gamps` process ends (gamps_cli.cli.exit_now): a command that loaded torch skips
+the interpreter's teardown, but only after what a normal exit does that matters -- the
+atexit handlers (the store closed, so SQLite has checkpointed its WAL into the database
+file), complete stdout and stderr, the command's exit code -- and a process with a
+non-daemon thread still running exits normally (waiting for it). The real console
+script in real processes."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+import textwrap
+
+from processes import gamps
+
+
+def finish(p: subprocess.Popen) -> tuple[int, str, str]:
+    out, err = p.communicate(timeout=300)
+    return p.returncode, out, err
+
+
+def test_a_computing_command_leaves_a_closed_store_and_its_whole_output(tmp_path):
+    code, out, err = finish(gamps(tmp_path, "collect", "gridworld", "--n", 5, "--seeds", 40, "--format", "json"))
+    assert code == 0, err
+    rows = json.loads(out)  # all of it, flushed
+    assert len(rows) == 80 and {r["kind"] for r in rows} == {"dataset"}
+    leftovers = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("gamps.db-"))
+    assert leftovers == [], f"the store was not closed (SQLite's WAL not checkpointed): {leftovers}"
+    with sqlite3.connect(tmp_path / "gamps.db") as con:
+        assert con.execute("SELECT count(*) FROM datasets").fetchone() == (80,)
+
+
+def test_an_error_after_torch_is_loaded_keeps_its_exit_code_and_line(tmp_path):
+    code, out, err = finish(gamps(tmp_path, "fit-model", "99"))
+    assert code == 2
+    assert err.strip().splitlines() == ["error: no dataset with id 99: `gamps ls datasets` lists the ids"]
+
+
+def run_python(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=300)
+
+
+def test_exit_now_runs_the_atexit_handlers_and_flushes():
+    p = run_python("""
+        import atexit, sys
+        import torch
+        from gamps_cli.cli import exit_now
+        atexit.register(lambda: sys.stdout.write(" and the handler"))
+        sys.stdout.write("the output")
+        sys.stderr.write("a warning")
+        exit_now(4)
+        print("not reached")
+    """)
+    assert (p.returncode, p.stdout, p.stderr) == (4, "the output and the handler", "a warning")
+
+
+def test_exit_now_waits_for_a_non_daemon_thread():
+    p = run_python("""
+        import threading, time
+        import torch
+        from gamps_cli.cli import exit_now
+        threading.Thread(target=lambda: (time.sleep(0.5), print("the thread ended"))).start()
+        exit_now(3)
+    """)
+    assert (p.returncode, p.stdout.strip()) == (3, "the thread ended")
