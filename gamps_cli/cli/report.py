@@ -8,7 +8,6 @@ from enum import Enum
 from typing import Annotated, Optional
 
 import typer
-from rich.table import Table
 
 from gamps_cli.cli.common import err, globals_of, handle_errors, out, to_strict_json, torch_threads
 from gamps_cli.config import get_experiment
@@ -63,6 +62,8 @@ def table1(
     elif fmt is TableFormat.markdown:
         sys.stdout.write(_pipe_table(*table1_wide(long)) + "\n")
     else:
+        from rich.table import Table
+
         t = Table(title=f"Table 1 — {domain_info(env).env_id} (mean ± 95% CI over runs)")
         for c in ("method", "N", "q", "model fit", "metric", "measured", "paper", "runs"):
             t.add_column(c, justify="right" if c in ("N", "q", "runs") else "left")
@@ -268,6 +269,8 @@ def curves_cmd(
     elif fmt is CurvesFormat.json:
         sys.stdout.write(to_strict_json(agg.to_dict(orient="records")) + "\n")
     else:
+        from rich.table import Table
+
         from gamps_cli.report.figures import env_name
 
         last = agg.sort_values("k").groupby(by, dropna=False, sort=False).tail(1)
@@ -358,6 +361,8 @@ def summary_cmd(
         pd.concat([summ.assign(table="summary"), imp.assign(table="improvement")], ignore_index=True)[
             ["table", *dict.fromkeys([*summ.columns, *imp.columns])]].to_csv(sys.stdout, index=False)
     else:
+        from rich.table import Table
+
         s_view, i_view = _summary_views(summ, imp, by)
         if fmt is TableFormat.markdown:
             sys.stdout.write("Summary over runs (95% CIs)\n\n" + _markdown(s_view) + "\n\n"
