@@ -137,8 +137,10 @@ def run_timed(argv: list[str], *, stdout_path: Path | None = None, cwd: str | No
 def bench_startup(repeats: int = 10) -> dict[str, Any]:
     """Wall times of short ``gamps`` processes (the console script), each after one
     warm-up run, the commands interleaved round by round so that a change of load meets
-    all of them; beside a bare ``python -c "import torch"``, ``python -c pass`` and ``python
-    -c "import gamps_cli.runner"`` (what a spawned worker imports before it takes a job).
+    all of them; beside a bare ``python -c "import torch"`` (the issue's baseline),
+    ``import torch`` ended by ``os._exit`` as gamps ends its torch commands
+    (:func:`gamps_cli.cli.exit_now`: without the interpreter's teardown), ``python -c
+    pass`` and what a worker imports before it takes a job (:mod:`gamps_cli.workers`).
     ``report table1`` reads a small store (``regression-table1``: 3 runs of 300 + 300
     trajectories, made first); ``collect gridworld --n 10`` collects a new dataset each
     time (a new ``--seed``)."""
@@ -152,7 +154,9 @@ def bench_startup(repeats: int = 10) -> dict[str, Any]:
         cmds: dict[str, Callable[[], list[str]]] = {
             "python -c pass": lambda: [sys.executable, "-c", "pass"],
             'python -c "import torch"': lambda: [sys.executable, "-c", "import torch"],
-            'python -c "import gamps_cli.runner"': lambda: [sys.executable, "-c", "import gamps_cli.runner"],
+            'python -c "import torch; os._exit(0)"': lambda: [sys.executable, "-c", "import os, torch; os._exit(0)"],
+            "a worker's imports (torch, gamps_cli.train)": lambda: [sys.executable, "-c",
+                                                                    "import torch, gamps_cli.train, gamps_cli.workers"],
             "gamps --help": lambda: g + ["--help"],
             "gamps train --help": lambda: g + ["train", "--help"],
             "gamps ls runs": lambda: g + h + ["ls", "runs"],
@@ -620,6 +624,11 @@ def figures(results: dict[str, Any]) -> list[dict[str, Any]]:
                 target = torch_s + TARGETS["startup_compute_over_torch_s"]
                 ok = st["median"] - torch_s <= TARGETS["startup_compute_over_torch_s"]
             add(f"startup:{name}", f"`{name}`", "s", st, target, st["median"] / torch_s, "import torch", ok)
+            if name.startswith("gamps collect") and 'python -c "import torch; os._exit(0)"' in s:
+                fast = s['python -c "import torch; os._exit(0)"']["median"]  # the same exit as gamps's
+                add(f"startup:{name}:vs-fast-exit", f"  the same, over `import torch; os._exit(0)`", "s",
+                    {k: (v - fast if k in ("median", "q1", "q3", "min", "max") else v) for k, v in st.items()},
+                    None, st["median"] / fast, "import torch; os._exit(0)")
     if "table1_cli" in results:
         c = results["table1_cli"]
         torch_s = su["seconds"]['python -c "import torch"']["median"] if su else None
