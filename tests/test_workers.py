@@ -17,8 +17,9 @@ import gamps_cli.runner as runner_mod
 from gamps_cli import workers as local_workers
 from gamps_cli.runner import RunSpec, execute, plan
 from gamps_cli.store import Store
-from gamps_cli.train import load_state, make_config
+from gamps_cli.train import make_config
 from processes import one_torch_thread  # noqa: F401 (an autouse fixture)
+from test_lifecycle import check_consistent
 
 COLUMNS = ["seed", "k", "return", "grad_norm", "ess", "fit_loss"]
 
@@ -99,24 +100,20 @@ def test_more_started_workers_than_jobs_are_stopped(tmp_path, reference):
     pd.testing.assert_frame_equal(frame(store), reference[reference["seed"] < 2].reset_index(drop=True))
 
 
-def check_consistent(store: Store) -> None:
-    its = store.iterations_frame()
-    for run in store.runs():
-        ks = its.loc[its["run_id"] == run.id, "k"].tolist()
-        assert ks == list(range(len(ks))), f"run {run.id}: iterations {ks}"
-        assert run.iterations_done == len(ks) - (run.status == "finished")
-        if ks:
-            assert load_state(run.checkpoint)["k"] == run.iterations_done
+def long_runs_never_flushed(tmp_path, monkeypatch):
+    """Two long runs whose chunks never fall due (everything is stored by a flush on the
+    run's end, its worker's death or a stop), and a counter of the iterations received."""
+    monkeypatch.setattr(runner_mod, "FLUSH_SECONDS", 1e9)
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, specs(k=200, seeds=(0, 1), n=300))
+    return store, jobs, {}
 
 
 def test_received_iterations_are_stored_when_the_parent_stops(tmp_path, monkeypatch):
     """Nothing is stored before a stop (chunks never fall due here): the parent's error
     in the middle of the runs still stores every iteration it had received, each run at
     an iteration boundary with its checkpoint."""
-    monkeypatch.setattr(runner_mod, "FLUSH_SECONDS", 1e9)
-    store = open_store(tmp_path)
-    jobs, _ = plan(store, specs(k=200, seeds=(0, 1), n=300))
-    received: dict[int, int] = {}
+    store, jobs, received = long_runs_never_flushed(tmp_path, monkeypatch)
 
     def count_then_stop(run_id, rec):
         received[run_id] = received.get(run_id, 0) + 1
@@ -133,10 +130,7 @@ def test_received_iterations_are_stored_when_the_parent_stops(tmp_path, monkeypa
 def test_received_iterations_are_stored_when_a_worker_dies(tmp_path, monkeypatch):
     """Chunks never fall due: the iterations of a run whose worker is killed are stored
     when the parent sees it die, and the run is interrupted (not failed) and resumable."""
-    monkeypatch.setattr(runner_mod, "FLUSH_SECONDS", 1e9)
-    store = open_store(tmp_path)
-    jobs, _ = plan(store, specs(k=200, seeds=(0, 1), n=300))
-    received: dict[int, int] = {}
+    store, jobs, received = long_runs_never_flushed(tmp_path, monkeypatch)
 
     def count_then_kill(run_id, rec):
         received[run_id] = received.get(run_id, 0) + 1
