@@ -214,7 +214,8 @@ def bench_table1(repeats: int = 3) -> dict[str, Any]:
     """The Table 1 protocol (experiment ``table1``) in process on a fresh store, stage by stage."""
     _one_torch_thread()
     from gamps_cli import pipeline
-    from gamps_cli.report.tables import table1_frame
+    from gamps_cli.report.sources import evaluation_rows
+    from gamps_cli.report.tables import table1_rows
     from gamps_cli.store import Store
 
     exp = get_experiment("table1")
@@ -234,10 +235,14 @@ def bench_table1(repeats: int = 3) -> dict[str, Any]:
                 stages.setdefault(f"fit {w}", []).append(t)
             _, t = _timed(lambda: pipeline.evaluate_models(store, store.models()))
             stages.setdefault("evaluate", []).append(t)
-            df, t = _timed(lambda: table1_frame(store.evaluations_frame()))
+            def report():
+                evals, columns = evaluation_rows(store, experiment=exp, q=exp.q)
+                return table1_rows(evals, columns=columns)
+
+            long, t = _timed(report)
             stages.setdefault("report", []).append(t)
             totals.append(time.perf_counter() - t_all)
-    cos = df[df.metric == "cosine_oracle"].set_index("method")["mean"].to_dict()
+    cos = {r["method"]: r["mean"] for r in long if r["metric"] == "cosine_oracle"}
     return {"runs": exp.runs, "n_trajectories": exp.n_trajectories, "n_validation": exp.n_validation,
             "total_s": stats(totals), "stages_s": {k: stats(v) for k, v in stages.items()}, "cosine_oracle": cos}
 
