@@ -17,9 +17,11 @@ import textwrap
 
 import pytest
 
-HEAVY = ("torch", "scipy", "pandas", "matplotlib", "pyarrow")
-COMPILER = ("torch._dynamo", "sympy", "matplotlib")
-"""What a computing command must not load: torch.optim's compiler stack (1.5-3 s) and plotting."""
+HEAVY = ("torch", "scipy", "pandas", "matplotlib", "pyarrow", "pydantic")
+"""pydantic: typer 0.29 coerces every option through it (0.15-0.2 s; pyproject pins typer < 0.29)."""
+COMPILER = ("torch._dynamo", "sympy", "matplotlib", "pydantic")
+"""What a computing command must not load: torch.optim's compiler stack (1.5-3 s), plotting,
+and typer 0.29's pydantic coercion."""
 
 COMMANDS = ["collect", "fit-model", "evaluate-gradient", "train", "ls", "show", "export", "check", "report",
             "report table1", "report curves", "report summary", "report weights", "report html"]
