@@ -2,7 +2,12 @@
 
 Pure functions, no state, no I/O. Every computation is a batched tensor operation
 (``cumsum``, ``einsum``, masked sums); there is no Python loop over trajectories,
-time steps or parameters.
+time steps or parameters. Tensors in, tensors out; the importance weights, the ESS and
+the MVG coefficients compute in numpy on the tensors' memory (CPU, no autograd), whose
+small-array calls cost a fraction of torch's; the time-step cumulative sum is
+:func:`gamps_cli.value.cumsum_t` (one add per step; the loop lives there) and the
+per-decision log weights of a log-ratio tensor are cached for the trajectory weights of
+the same tensor (:func:`gamps_cli.value.derived`).
 
 Conventions (shapes in the argument names)
 ------------------------------------------

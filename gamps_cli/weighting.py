@@ -5,7 +5,8 @@
   with the per-decision importance weight ``rho`` of the current policy against the
   behaviour policy, in log space.
 
-Weights are normalised to sum to one before a fit (:func:`normalise`).
+Weights are normalised to sum to one before a fit (:func:`normalise`). A tabular policy's
+log ratios and weights are table look-ups at the data's (s, a) pairs, in numpy.
 """
 
 from __future__ import annotations
