@@ -81,6 +81,7 @@ class Layout:
         """``EFFECT_PROBS[s, a, m]``: true probability of movement effect ``m`` (the same in both versions)."""
         self._cum_effects = np.cumsum(self.EFFECT_PROBS, axis=-1)
         self._onehot_move = torch.nn.functional.one_hot(torch.as_tensor(self.MOVE), N_STATES).to(torch.float64)
+        self.MOVE.flags.writeable = False  # the geometry is fixed (and DP caches what it derives from it)
 
     def __repr__(self) -> str:
         return f"Layout({self.version!r})"

@@ -118,7 +118,8 @@ class TabularSoftmaxPolicy(Policy):
     def with_params(self, theta: torch.Tensor) -> "TabularSoftmaxPolicy":
         """A copy at ``theta`` (``[S * A]`` or ``[S, A]``) sharing the fixed rows (they are
         never modified): only ``theta`` is copied."""
-        theta = torch.as_tensor(theta, dtype=DTYPE)
+        if not (isinstance(theta, torch.Tensor) and theta.dtype == DTYPE):
+            theta = torch.as_tensor(theta, dtype=DTYPE)
         if theta.numel() != self.n_states * self.n_actions:
             raise ValueError(f"theta has {theta.numel()} entries, expected {self.n_states * self.n_actions}")
         new = object.__new__(TabularSoftmaxPolicy)

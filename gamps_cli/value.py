@@ -64,19 +64,21 @@ def expected_return(
     return mu_S @ V
 
 
-_FLAT_MOVES: dict[tuple, np.ndarray] = {}
+_FLAT_MOVES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _flat_moves(move_SM: np.ndarray) -> np.ndarray:
-    """``s * S + move(s, m)``, ``[S M]`` (cached by the table's contents)."""
-    key = (move_SM.shape, move_SM.dtype.str, move_SM.tobytes())
-    flat = _FLAT_MOVES.get(key)
-    if flat is None:
-        S = move_SM.shape[0]
-        flat = (np.arange(S)[:, None] * S + move_SM).reshape(-1)
+    """``s * S + move(s, m)``, ``[S M]``; cached for read-only tables (the layouts' are),
+    which cannot change: the cache keeps the table, so its id is not reused."""
+    hit = _FLAT_MOVES.get(id(move_SM))
+    if hit is not None and hit[0] is move_SM:
+        return hit[1]
+    S = move_SM.shape[0]
+    flat = (np.arange(S)[:, None] * S + move_SM).reshape(-1)
+    if not move_SM.flags.writeable and move_SM.base is None:  # (a read-only view of a writeable array could change)
         if len(_FLAT_MOVES) >= 8:
             _FLAT_MOVES.clear()
-        _FLAT_MOVES[key] = flat
+        _FLAT_MOVES[id(move_SM)] = (move_SM, flat)
     return flat
 
 

@@ -253,3 +253,21 @@ def test_importance_weights_follow_in_place_changes_of_the_log_ratios():
     torch.testing.assert_close(per_decision_weights(lr, mask),
                                torch.tensor([[math.exp(1.1), math.exp(2.3), math.exp(3.6)], [math.exp(0.5), math.exp(2.0), 0.0]], dtype=F64))
     torch.testing.assert_close(trajectory_weights(lr, mask), torch.exp(torch.tensor([3.6, 2.0], dtype=F64)))
+
+
+def test_effect_dp_of_a_changed_movement_table_is_not_stale():
+    """The flattened movement table is cached only for read-only tables (the layouts'): a
+    writeable table changed in place between two calls gives the new dynamics' values."""
+    assert not gw.V1.MOVE.flags.writeable
+    move = gw.V1.MOVE.copy()
+    pi = np.full((25, 4), 0.25)
+    E = gw.V1.EFFECT_PROBS
+    before = effect_values(move, E, gw.REWARD, pi, gw.GAMMA)[1]
+    np.testing.assert_array_equal(before, effect_values(gw.V1.MOVE, E, gw.REWARD, pi, gw.GAMMA)[1])
+    move[5] = 5  # (1, 0) no longer reaches the goal
+    after = effect_values(move, E, gw.REWARD, pi, gw.GAMMA)[1]
+    onehot = torch.nn.functional.one_hot(torch.as_tensor(move), 25).to(F64)
+    P = torch.einsum("sam,smt->sat", torch.as_tensor(E), onehot)
+    _, V_ref = evaluate_policy(P, torch.as_tensor(gw.REWARD), torch.as_tensor(pi), gw.GAMMA)
+    np.testing.assert_allclose(after, V_ref.numpy(), rtol=1e-13, atol=2e-12)
+    assert after[5] < before[5] - 0.5

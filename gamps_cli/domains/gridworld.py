@@ -204,7 +204,7 @@ class GridworldEffectModel(TransitionModel):
 
     def consistent_effects(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         """``C[..., m] = 1[MOVE[s, m] == s']``: the effects that explain each transition."""
-        move = torch.as_tensor(self.layout.MOVE)
+        move = torch.tensor(self.layout.MOVE)
         return move[obs.long()] == next_obs.long()[..., None]
 
     N_KEYS = gw.N_ACTIONS * 32
