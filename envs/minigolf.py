@@ -179,13 +179,15 @@ def sample_noise(generator: torch.Generator, shape: torch.Size | tuple[int, ...]
         eps, float64 tensor of the given shape with ``|eps| <= NOISE_BOUND``.
     """
     shape = torch.Size(shape)
-    eps = NOISE_STD * torch.randn(shape, generator=generator, dtype=DTYPE)
-    rejected = eps.abs() > NOISE_BOUND
-    while bool(rejected.any()):
-        n_rejected = int(rejected.sum())
-        eps[rejected] = NOISE_STD * torch.randn(n_rejected, generator=generator, dtype=DTYPE)
-        rejected = eps.abs() > NOISE_BOUND
-    return eps
+    # the draws are torch's; the scaling and the rejection bookkeeping are numpy's (the
+    # same products and comparisons, without torch's per-op overhead on small arrays)
+    eps = torch.randn(shape, generator=generator, dtype=DTYPE).numpy()
+    eps *= NOISE_STD  # in place: a 0-d array stays an array
+    rejected = np.abs(eps) > NOISE_BOUND
+    while rejected.any():
+        eps[rejected] = NOISE_STD * torch.randn(int(np.count_nonzero(rejected)), generator=generator, dtype=DTYPE).numpy()
+        rejected = np.abs(eps) > NOISE_BOUND
+    return torch.from_numpy(eps)
 
 
 def next_state(x: torch.Tensor, action: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:

@@ -206,6 +206,30 @@ def test_noise_reproducible_and_shaped() -> None:
     assert a.shape == (4, 5) and torch.equal(a, b) and not torch.equal(a, c)
 
 
+def test_noise_draws_are_the_torch_rejection_loop() -> None:
+    """The draws of ``sample_noise`` (numpy bookkeeping since issue 11) are those of the
+    plain torch loop: one ``randn`` of the shape, then one ``randn`` of the rejected count
+    per round, the rejected entries replaced in order. The same bits and the generator
+    left in the same state, for shapes with rejections, 0-d and empty ones."""
+    def torch_loop(g, shape):
+        eps = 0.3 * torch.randn(shape, generator=g, dtype=torch.float64)
+        rejected = eps.abs() > 1.0
+        while bool(rejected.any()):
+            eps[rejected] = 0.3 * torch.randn(int(rejected.sum()), generator=g, dtype=torch.float64)
+            rejected = eps.abs() > 1.0
+        return eps
+
+    rounds = 0
+    for seed, shape in [(0, (20, 500)), (1, (20, 174, 10)), (2, (7,)), (3567, ()), (5, ()), (6, (0,)), (7, (3, 0, 2))]:
+        g1, g2 = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed)
+        a, b = mg.sample_noise(g1, shape), torch_loop(g2, shape)
+        assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b), (seed, shape)
+        assert torch.equal(torch.rand(4, generator=g1, dtype=torch.float64), torch.rand(4, generator=g2, dtype=torch.float64))
+        first = 0.3 * torch.randn(shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        rounds += int((first.abs() > 1.0).sum())
+    assert rounds >= 10  # the redraws are exercised (seed 3567: a rejected 0-d draw)
+
+
 def test_sample_initial() -> None:
     x0 = mg.sample_initial(torch.Generator().manual_seed(1), (200_000,))
     assert x0.dtype == torch.float64 and x0.shape == (200_000,)
