@@ -1,3 +1,3 @@
-from gamps_cli.cli import main
+from gamps_cli.cli import run
 
-main()
+run()

@@ -125,7 +125,7 @@ def test_forced_reevaluation_replaces_instead_of_duplicating(tmp_path):
     (["ls", "nothing"], "nothing"),
 ])
 def test_console_entry_point_gives_one_line_usage_errors(tmp_path, args, names):
-    """`gamps` as installed (gamps_cli.cli:main): click's usage errors become one line."""
+    """`gamps` as installed (gamps_cli.cli:run): click's usage errors become one line."""
     import subprocess
     import sys
 

@@ -65,3 +65,18 @@ def test_exit_now_waits_for_a_non_daemon_thread():
         exit_now(3)
     """)
     assert (p.returncode, p.stdout.strip()) == (3, "the thread ended")
+
+
+def test_main_in_process_exits_by_SystemExit(tmp_path, monkeypatch):
+    """main() (what tests call in process, after torch is loaded) raises SystemExit; only
+    run(), the process's entry point, ends the process with os._exit."""
+    import pytest
+    import torch  # noqa: F401 (loaded, as in a computing command)
+
+    from gamps_cli.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["gamps", "--home", str(tmp_path), "--db", f"sqlite:///{tmp_path / 'g.db'}",
+                                      "collect", "gridworld", "--n", "5", "--seed", "0", "--format", "json"])
+    with pytest.raises(SystemExit) as e:
+        main()
+    assert e.value.code == 0

@@ -115,7 +115,26 @@ def main() -> None:
     except typer_exc.Abort:
         sys.stderr.write("aborted\n")
         sys.exit(1)
-    exit_now(rv if isinstance(rv, int) else 0)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def run() -> None:
+    """The `gamps` process (console script, ``python -m gamps_cli``): :func:`main`, then
+    :func:`exit_now` with its exit code. (:func:`main` itself exits by SystemExit, so that
+    it can be called in process, by the tests.)"""
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): printed, exit code 1
+        import sys
+
+        sys.stderr.write(f"{code}\n")
+        code = 1
+    exit_now(code)
 
 
 def exit_now(code: int) -> None:
