@@ -192,6 +192,7 @@ class Loop:
         self.model = self.domain.make_model(self.settings) if cfg.algo in ("gamps", "ml") else None
         self.k = 0
         self.metrics: dict[str, float] = {}
+        self._policy: tuple[int, Any] | None = None
         if state is not None:
             self.load_state(state)
 
@@ -209,11 +210,17 @@ class Loop:
 
     @property
     def policy(self):
-        return self.policy0.with_params(self.theta.detach())
+        """The policy at the current theta (one copy per update of theta: ``_version``
+        counts its in-place updates, the optimiser's step and a checkpoint's load)."""
+        v = self.theta._version
+        if self._policy is None or self._policy[0] != v:
+            self._policy = (v, self.policy0.with_params(self.theta.detach()))
+        return self._policy[1]
 
     # -- one iteration ------------------------------------------------------------
     def evaluate(self, k: int) -> float:
-        return self.domain.evaluate_return(self.policy, iteration_generator(self.seed, k, 1), self.settings)
+        gen = None if self.domain.exact_evaluation else iteration_generator(self.seed, k, 1)
+        return self.domain.evaluate_return(self.policy, gen, self.settings)
 
     def gradient(self) -> tuple[torch.Tensor, float, float | None, dict[str, float]]:
         """(gradient, ESS, fit loss, phase times) at the current theta."""

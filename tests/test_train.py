@@ -529,3 +529,25 @@ def test_run_leaving_the_data_support_is_recorded_as_failed(tmp_path):
     assert outcomes["gamps"].status == "failed" and "support" in outcomes["gamps"].reason
     assert outcomes["gpomdp"].status == "finished"
     assert {r.algo: r.status for r in store.runs()} == {"gamps": "failed", "gpomdp": "finished"}
+
+
+@pytest.mark.parametrize("env", ["gridworld", "minigolf"])
+def test_the_loops_policy_follows_theta(env):
+    """Loop.policy is one copy per value of theta: the same object while theta is
+    unchanged, a new one at the new theta after a step, a checkpoint's load or an
+    in-place change."""
+    domain = get_domain(env)
+    batch = domain.collect(domain.behaviour_policy(0), 20, data_rng(0, "train"))
+    loop = Loop(make_config("gamps", env, 20, 3), batch, seed=0)
+    first = loop.policy
+    assert loop.policy is first and torch.equal(first.theta.reshape(-1), loop.theta.reshape(-1))
+    before = loop.state()
+    loop.step()
+    after = loop.policy
+    assert after is not first and torch.equal(after.theta.reshape(-1), loop.theta.reshape(-1))
+    assert not torch.equal(after.theta, first.theta)
+    loop.load_state(before)
+    assert torch.equal(loop.policy.theta.reshape(-1), before["theta"].reshape(-1))
+    with torch.no_grad():
+        loop.theta.add_(0.5)
+    assert torch.equal(loop.policy.theta.reshape(-1), loop.theta.reshape(-1))

@@ -27,6 +27,8 @@ class Domain(ABC):
     discrete: bool
     default_n: int
     """Dataset size of the paper's experiment on this env."""
+    exact_evaluation: bool = False
+    """Whether :meth:`evaluate_return` is exact (DP) and ignores its generator."""
 
     @abstractmethod
     def behaviour_policy(self, policy_seed: int) -> Policy:
@@ -53,8 +55,9 @@ class Domain(ABC):
         state-value baseline, SPEC §1)."""
 
     @abstractmethod
-    def evaluate_return(self, policy: Policy, generator: torch.Generator) -> float:
-        """Discounted return of ``policy`` on the real env (exact where possible)."""
+    def evaluate_return(self, policy: Policy, generator: torch.Generator | None) -> float:
+        """Discounted return of ``policy`` on the real env (exact where possible: then
+        :attr:`exact_evaluation`, and ``generator`` may be None)."""
 
     @abstractmethod
     def evaluation_metrics(self, policy: Policy, model: TransitionModel, train: TrajectoryBatch,

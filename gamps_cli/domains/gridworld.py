@@ -28,6 +28,7 @@ class GridworldDomain(Domain):
     default_n = 1000
     gamma = gw.GAMMA
     discrete = True
+    exact_evaluation = True
     policy_lr = 0.2
     policy_betas = (0.9, 0.999)
 
