@@ -58,6 +58,10 @@ DASK_CONFIG = {
     "distributed.admin.tick.interval": "500ms",
     "distributed.worker.memory.monitor-interval": "1s",
     "distributed.scheduler.work-stealing": False,  # independent tasks, queued on the scheduler
+    # Dask's default sets MALLOC_TRIM_THRESHOLD_=65536 in its workers, which also turns off
+    # glibc's dynamic mmap threshold: every array over 128 kB is then mmapped and unmapped
+    # again (page faults, 3-5x the local workers' system time, ~30% of the figure2 sweep).
+    "distributed.nanny.pre-spawn-environ": dict(WORKER_ENV),
 }
 """The LocalCluster's settings: the tasks are pure-Python-bound computations of seconds;
 Dask's monitoring threads compete with them for the GIL. (Workers started by hand take
@@ -266,8 +270,7 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
     exception of the task means a lost worker."""
     import platform
 
-    from gamps_cli.runner import failure_reason
-    from gamps_cli.train import run_loop
+    from gamps_cli.train import failure_reason, run_loop
 
     _one_thread()
     out = ChunkResult(chunk.run_id, worker=f"{platform.node()} pid {os.getpid()}")

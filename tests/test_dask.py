@@ -336,3 +336,21 @@ def test_sigint_to_the_process_group_interrupts_and_resume_finishes(tmp_path):
     _, err = done.communicate(timeout=300)
     assert done.returncode == 0, err
     assert_same(open_store(home), open_store(reference))
+
+
+def _worker_environment() -> dict:
+    import os
+
+    import torch
+
+    return {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")} | {"threads": torch.get_num_threads()}
+
+
+def test_local_cluster_workers_run_one_thread_without_dasks_malloc_trim(cluster):
+    """The LocalCluster's workers: one thread, and not Dask's MALLOC_TRIM_THRESHOLD_
+    (which turns off glibc's dynamic mmap threshold: every large array mmapped and
+    unmapped again, several times the local workers' system time)."""
+    _, client = cluster
+    envs = client.run(_worker_environment)
+    assert len(envs) == 2
+    assert all(e == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "threads": 1} for e in envs.values()), envs
