@@ -27,6 +27,7 @@ loopback, one thread each) is started for the command and closed after it.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import os
 import queue
 import signal
@@ -45,6 +46,8 @@ EXECUTORS = ("local", "dask")
 CHUNK_SECONDS = 2.0
 """Work per task of a run: a lost worker loses at most this much; a first SIGINT waits
 for it (then the runs are interrupted)."""
+MAX_RUNS_PER_TASK = 32
+"""The most short runs packed into one task (:func:`run_chunks`)."""
 STOP_GRACE = 10.0
 """Seconds (beyond a chunk's) that a first SIGINT/SIGTERM waits for the chunks under way."""
 CONNECT_TIMEOUT = 5.0
@@ -256,6 +259,8 @@ class ChunkResult:
     """None: the run goes on (submit its next chunk); else finished or failed."""
     reason: str = ""
     worker: str = ""
+    seconds: float = 0.0
+    """The wall time the chunk took on its worker."""
 
 
 class _ChunkDone(Exception):
@@ -294,6 +299,23 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
         pass
     except Exception as e:
         out.status, out.reason = "failed", failure_reason(e)
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+def run_chunks(chunks: tuple[Chunk, ...]) -> list[ChunkResult]:
+    """On a worker: the chunks of several short runs, one after the other, within the
+    first's time budget (so that runs of a fraction of a second do not each pay a task's
+    round trip). A chunk not begun when the budget is spent comes back with no records,
+    its checkpoint unchanged and status None: the driver submits it again."""
+    t0 = time.perf_counter()
+    out = []
+    for c in chunks:
+        left = chunks[0].seconds - (time.perf_counter() - t0)
+        if out and left <= 0:
+            out.append(ChunkResult(c.run_id, checkpoint=c.checkpoint))
+        else:
+            out.append(run_chunk(dataclasses.replace(c, seconds=max(0.0, left))))
     return out
 
 
@@ -301,27 +323,39 @@ def execute_runs(store, jobs: list, *, workers: int | None, scheduler: str | Non
                  stop, chunk_seconds: float | None = None) -> None:
     """The jobs of :func:`gamps_cli.runner.execute` on a Dask cluster; ``write(run_id,
     records, checkpoint)`` (a chunk in one transaction) and ``end`` are the runner's (the
-    driver writes). As many runs are in flight as the cluster has
-    worker threads, plus one (so a worker finishing a chunk finds the next task waiting).
-    A first SIGINT/SIGTERM (``stop.requested``) stops submitting: the chunks in flight
-    are stored, then KeyboardInterrupt is raised (the runner marks the runs interrupted);
-    a second raises at once."""
+    driver writes). As many tasks are in flight as the cluster has worker threads, plus
+    one (so a worker finishing a task finds the next waiting). A task is a chunk of one
+    run, or of several short ones (:func:`run_chunks`: as many as the runs finished so far
+    say fit in ``chunk_seconds``, at most :data:`MAX_RUNS_PER_TASK`). A first
+    SIGINT/SIGTERM (``stop.requested``) stops submitting: the chunks in flight are stored,
+    then KeyboardInterrupt is raised (the runner marks the runs interrupted); a second
+    raises at once."""
     from distributed import KilledWorker
 
-    from gamps_cli.runner import _check_checkpoint, failure_reason
+    from gamps_cli.runner import _check_checkpoint
+    from gamps_cli.train import failure_reason
 
     seconds = CHUNK_SECONDS if chunk_seconds is None else chunk_seconds
     home = str(Path(store.home).resolve())
-    pending = deque(jobs)
+    pending: deque = deque((j, j.checkpoint) for j in jobs)  # (job, checkpoint to start from)
     stored: dict[int, bool] = {j.run_id: j.start_k > 0 for j in jobs}
     done: queue.Queue = queue.Queue()
-    inflight: dict[Any, Any] = {}  # future -> job
+    inflight: dict[Any, list] = {}  # future -> its jobs
+    run_seconds: list[float] = []  # the wall time of each run finished in one chunk
+
+    def per_task() -> int:
+        if not run_seconds or seconds <= 0:
+            return 1
+        typical = sorted(run_seconds)[len(run_seconds) // 2]
+        return max(1, min(MAX_RUNS_PER_TASK, int(seconds / max(typical, 1e-3))))
 
     with dask_client(scheduler, workers) as client:
-        def submit(job, checkpoint: bytes | None) -> None:
-            task = Chunk(job.run_id, job.spec.cfg, job.spec.seed, home, Ref.of(job.dataset), checkpoint, seconds)
-            f = client.submit(run_chunk, task, pure=False, retries=0, key=f"gamps-run-{job.run_id}-{time.time_ns()}")
-            inflight[f] = job
+        def submit(batch: list) -> None:
+            chunks = tuple(Chunk(j.run_id, j.spec.cfg, j.spec.seed, home, Ref.of(j.dataset), ck, seconds)
+                           for j, ck in batch)
+            key = f"gamps-run-{batch[0][0].run_id}-{time.time_ns()}"
+            f = client.submit(run_chunks, chunks, pure=False, retries=0, key=key)
+            inflight[f] = [j for j, _ in batch]
             f.add_done_callback(done.put)
 
         slots, checked = _slots(client), time.monotonic()
@@ -335,13 +369,18 @@ def execute_runs(store, jobs: list, *, workers: int | None, scheduler: str | Non
                 if time.monotonic() - checked > 2.0:
                     slots, checked = _slots(client), time.monotonic()
                 while pending and len(inflight) < slots + 1:
-                    job = pending.popleft()
-                    try:
-                        _check_checkpoint(job)
-                    except Exception as e:  # the run cannot start: recorded, the others go on
-                        end(job.run_id, "failed", failure_reason(e))
-                        continue
-                    submit(job, job.checkpoint)
+                    batch = []
+                    while pending and len(batch) < per_task():
+                        job, ck = pending.popleft()
+                        if ck is job.checkpoint:  # a run's first chunk here: its checkpoint checked first
+                            try:
+                                _check_checkpoint(job)
+                            except Exception as e:  # the run cannot start: recorded, the others go on
+                                end(job.run_id, "failed", failure_reason(e))
+                                continue
+                        batch.append((job, ck))
+                    if batch:
+                        submit(batch)
             elif not inflight:
                 break
             if not inflight:
@@ -350,32 +389,38 @@ def execute_runs(store, jobs: list, *, workers: int | None, scheduler: str | Non
                 f = done.get(timeout=0.5)
             except queue.Empty:
                 continue
-            job = inflight.pop(f, None)
-            if job is None:
+            batch_jobs = inflight.pop(f, None)
+            if batch_jobs is None:
                 continue
             if f.status == "finished":
-                res: ChunkResult = f.result()
-                if res.records:
-                    write(job.run_id, res.records, res.checkpoint)
-                    stored[job.run_id] = True
-                if res.status is not None:
-                    end(job.run_id, res.status, res.reason)
-                elif not stop.requested:
-                    submit(job, res.checkpoint)
+                again = []
+                for job, res in zip(batch_jobs, f.result()):
+                    if res.records:
+                        write(job.run_id, res.records, res.checkpoint)
+                        stored[job.run_id] = True
+                    if res.status is not None:
+                        if res.status == "finished" and job.start_k == 0 and not again and res.records \
+                                and res.records[0].k == 0:
+                            run_seconds.append(res.seconds)  # a whole run in one chunk: what a run takes
+                        end(job.run_id, res.status, res.reason)
+                    elif not stop.requested:
+                        again.append((job, res.checkpoint))
+                pending.extendleft(reversed(again))  # continued before new runs start
             elif f.status == "error":
                 e = f.exception()
-                if isinstance(e, KilledWorker):
-                    how = (f"its Dask worker died running it, on every allowed attempt ({e}; see the workers' logs: "
-                           "out of memory, killed, or gamps not importable there)")
-                    if stored[job.run_id]:
-                        end(job.run_id, "interrupted", f"{how}: --resume continues it")
-                    else:
-                        end(job.run_id, "failed", f"{how}, before its first iteration was stored")
-                else:  # the task could not run (e.g. gamps is not importable on the worker)
-                    end(job.run_id, "failed", failure_reason(e))
+                for job in batch_jobs:
+                    if isinstance(e, KilledWorker):
+                        how = (f"its Dask worker died running it, on every allowed attempt ({e}; see the workers' "
+                               "logs: out of memory, killed, or gamps not importable there)")
+                        if stored[job.run_id]:
+                            end(job.run_id, "interrupted", f"{how}: --resume continues it")
+                        else:
+                            end(job.run_id, "failed", f"{how}, before its first iteration was stored")
+                    else:  # the task could not run (e.g. gamps is not importable on the worker)
+                        end(job.run_id, "failed", failure_reason(e))
             else:  # cancelled: the scheduler went away
-                raise SchedulerError(f"the Dask scheduler cancelled run {job.run_id}'s task (lost connection?): "
-                                     "--resume continues the unfinished runs")
+                raise SchedulerError(f"the Dask scheduler cancelled run {batch_jobs[0].run_id}'s task (lost "
+                                     "connection?): --resume continues the unfinished runs")
             del f
     if stop.requested:
         raise KeyboardInterrupt

@@ -354,3 +354,35 @@ def test_local_cluster_workers_run_one_thread_without_dasks_malloc_trim(cluster)
     envs = client.run(_worker_environment)
     assert len(envs) == 2
     assert all(e == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "threads": 1} for e in envs.values()), envs
+
+
+def test_run_chunks_runs_what_fits_and_returns_the_rest_unbegun(tmp_path):
+    """run_chunks with no time budget: the first chunk runs one iteration (as run_chunk
+    does), the others come back with no records, their checkpoint unchanged, not ended."""
+    from gamps_cli.cluster import Chunk, Ref, run_chunk, run_chunks
+
+    store = open_store(tmp_path)
+    jobs, _ = plan(store, grid_specs(seeds=(0, 1, 2), algos=("gamps",)))
+    home = str(tmp_path.resolve())
+    chunks = tuple(Chunk(j.run_id, j.spec.cfg, j.spec.seed, home, Ref.of(j.dataset), None, 0.0) for j in jobs)
+    first, *rest = run_chunks(chunks)
+    alone = run_chunk(chunks[0])
+    assert [r.k for r in first.records] == [0] and first.status is None
+    assert first.checkpoint == alone.checkpoint and first.records[0].ret == alone.records[0].ret
+    assert [(r.run_id, r.records, r.checkpoint, r.status) for r in rest] == [(j.run_id, [], None, None) for j in jobs[1:]]
+
+
+def test_short_runs_share_tasks_and_give_the_same_bits(cluster, tmp_path):
+    """Twelve short runs with a 5 s budget: once the first runs have said how long a run
+    takes, several go in one task (fewer tasks than runs), and every stored number and
+    checkpoint equals the in-process sweep's."""
+    from distributed import get_task_stream
+
+    address, client = cluster
+    specs = grid_specs(seeds=tuple(range(6)), k=2)
+    here = sweep(tmp_path / "here", specs)
+    with get_task_stream(client) as ts:
+        packed = sweep(tmp_path / "dask", specs, executor="dask", scheduler=address, chunk_seconds=5)
+    tasks = [t for t in ts.data if str(t.get("key", "")).startswith("gamps-run-")]
+    assert 0 < len(tasks) < len(specs), len(tasks)
+    assert_same(packed, here)
