@@ -2,6 +2,9 @@
 binaries (``/usr/lib/postgresql/<version>/bin``: initdb, pg_ctl), a new data directory
 under the temporary directory, listening on 127.0.0.1 on a free port, trust
 authentication for the superuser ``gamps``, and removed with its data when stopped.
+A server whose owner died without stopping it (a test session killed with SIGKILL) is
+stopped and removed by the next one that starts (:func:`reap_orphans`: the owner's pid
+is in the directory).
 
 As root the server runs as the ``postgres`` user (``runuser -u postgres --``): PostgreSQL
 refuses to run as root. ``scripts/install-postgres.sh`` installs the binaries.
@@ -103,8 +106,10 @@ class PgServer:
         reason = missing_reason()
         if reason:
             raise PgServerError(reason)
-        self.root = Path(tempfile.mkdtemp(prefix="gamps-pg-"))
+        reap_orphans()
+        self.root = Path(tempfile.mkdtemp(prefix=PREFIX))
         try:
+            (self.root / OWNER).write_text(f"{os.getpid()}\n")
             if self._as_postgres:
                 shutil.chown(self.root, "postgres", "postgres")
             self._run("initdb", "-D", str(self.data), "-U", SUPERUSER, "--auth=trust", "--encoding=UTF8", "--locale=C",
@@ -140,6 +145,13 @@ class PgServer:
         shutil.rmtree(self.root, ignore_errors=True)
         self.root = None
 
+    @classmethod
+    def at(cls, root: Path) -> "PgServer":
+        """The server of an existing directory (to stop it)."""
+        server = cls()
+        server.root = Path(root)
+        return server
+
     def __enter__(self) -> "PgServer":
         return self.start()
 
@@ -173,3 +185,39 @@ class PgServer:
 def _check_name(name: str) -> None:
     if not re.fullmatch(r"[a-z_][a-z0-9_]{0,62}", name):
         raise ValueError(f"database name {name!r}: use lower-case letters, digits and _ (at most 63)")
+
+
+PREFIX = "gamps-pg-"
+OWNER = "owner.pid"
+"""The file of a server's directory naming the process that started it."""
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, ended but not reaped, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True  # no /proc: as os.kill says
+
+
+def reap_orphans() -> list[Path]:
+    """Stop and remove the servers of this machine's temporary directory whose owner
+    process is gone; returns their directories. (Directories without an owner file are
+    left alone.)"""
+    reaped = []
+    for root in Path(tempfile.gettempdir()).glob(f"{PREFIX}*"):
+        try:
+            pid = int((root / OWNER).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if pid != os.getpid() and not _alive(pid):
+            PgServer.at(root).stop()
+            reaped.append(root)
+    return reaped
