@@ -1,6 +1,7 @@
 """What the store holds of an experiment, without pandas (``gamps ls experiments`` is a
-start-up-sensitive command: pandas alone costs it ~0.4 s). :mod:`gamps_cli.report.sources`
-builds its frames on these."""
+start-up-sensitive command: pandas alone costs it ~0.4 s): its training grid's cells, and
+its evaluated (weighting, seed) cells through the one evaluation filter of
+:func:`gamps_cli.report.sources.evaluation_rows`."""
 
 from __future__ import annotations
 
@@ -27,18 +28,11 @@ def grid_cells(store, experiment, *, algo=None, n=None, iterations=None, seeds=N
 
 def evaluated_cells(store, experiment) -> int:
     """How many (weighting, seed) cells of a model experiment (Table 1 kind) the store has
-    evaluated: datasets of its env, N, policy seed and seeds ``0 .. runs-1``; models of its
-    weightings (GAMPS at its q), fitted the experiment's way when it sets ``model_fit``
-    (unrecorded = "exact")."""
-    from gamps_cli.domains import domain_info
+    evaluated: the experiment's evaluations (:func:`gamps_cli.report.sources.evaluation_rows`:
+    datasets of its env, N, policy seed and seeds ``0 .. runs-1``, models fitted its way
+    when it sets ``model_fit``) of its weightings, GAMPS at its q."""
+    from gamps_cli.report.sources import evaluation_rows
 
-    env_id = domain_info(experiment.env).env_id
-    fit = experiment.extra.get("model_fit")
-    done = set()
-    for e in store.evaluation_records():
-        if (e["env_id"] == env_id and e["n_trajectories"] == experiment.n_trajectories
-                and e["policy_seed"] == experiment.policy_seed and e["seed"] < experiment.runs
-                and e["weighting"] in experiment.weightings and (e["weighting"] == "ml" or e["q"] == experiment.q)
-                and (fit is None or (e["model_fit"] or "exact") == fit)):
-            done.add((e["weighting"], e["seed"]))
-    return len(done)
+    kept, _ = evaluation_rows(store, experiment=experiment)
+    return len({(e["weighting"], e["seed"]) for e in kept
+                if e["weighting"] in experiment.weightings and (e["weighting"] == "ml" or e["q"] == experiment.q)})
