@@ -107,7 +107,15 @@ def rollout_outcomes(policy, model, obs_K, act_K, z_model, z_policy) -> set[str]
 
 
 # ====================================================================== Q and V
-SEEN: dict[str, set] = {}
+ROLLOUT_SEEDS, M_ROLLOUTS = (0, 1), 10
+
+
+def rollout_case(batch, model, seed: int):
+    """The (s, a) pairs of the batch and the rollout noise of ``seed`` (M per pair)."""
+    m = batch.mask_NT
+    obs, act = batch.obs_NT[m], batch.act_NT[m]
+    noise = draw_rollout_noise(model, 1, obs.shape[0], M_ROLLOUTS, H, torch.Generator().manual_seed(seed))
+    return obs, act, noise
 
 
 @pytest.mark.parametrize("model_name", ["learned", "fitted", "wide", "true"])
@@ -116,11 +124,10 @@ def test_per_rollout_returns_equal_rollout_q(batch, models, model_name, policy_n
     """``rollout_returns`` per rollout against ``rollout_q`` with one rollout per repeated
     (s, a) and the same noise, reshaped: the same numbers."""
     policy, model = POLICIES[policy_name](), models[model_name]
-    m = batch.mask_NT
-    obs, act = batch.obs_NT[m], batch.act_NT[m]
-    B, M, K = obs.shape[0], 10, obs.shape[0] * 10
-    for seed in (0, 1):
-        noise = draw_rollout_noise(model, 1, B, M, H, torch.Generator().manual_seed(seed))
+    M = M_ROLLOUTS
+    for seed in ROLLOUT_SEEDS:
+        obs, act, noise = rollout_case(batch, model, seed)
+        K = obs.shape[0] * M
         ref = rollout_q(policy, model, obs.repeat_interleave(M, 0), act.repeat_interleave(M, 0), rollouts=1, horizon=H,
                         gamma=GAMMA, reward_fn=mg.reward_and_termination,
                         noise={"model": noise["model"].reshape(H, K, 1), "policy": noise["policy"].reshape(H, K, 1, 1)})
@@ -128,19 +135,26 @@ def test_per_rollout_returns_equal_rollout_q(batch, models, model_name, policy_n
                                np.repeat(act.numpy()[:, 0], M), noise["model"].numpy().reshape(H, K),
                                noise["policy"].numpy().reshape(H, K), gamma=GAMMA, horizon=H)
         np.testing.assert_allclose(ours, ref.numpy(), rtol=0, atol=1e-12)
-        SEEN.setdefault(model_name, set()).update(rollout_outcomes(policy, model, obs.repeat_interleave(M, 0),
-                                                                   act.repeat_interleave(M, 0), noise["model"].reshape(H, K),
-                                                                   noise["policy"].reshape(H, K)))
 
 
-def test_the_rollouts_above_end_in_every_way():
-    """The comparisons above cover rollouts that end mid-horizon in the hole and lost,
-    at the first putt, and that reach the horizon (run after them: pytest keeps the order)."""
-    if len(SEEN) < 4:
-        pytest.skip("run with the per-rollout tests")
+def test_the_rollouts_compared_above_end_in_every_way(batch, models):
+    """The cases of the per-rollout comparison (every policy, both seeds) cover rollouts
+    that end mid-horizon in the hole and lost, at the first putt, and that reach the
+    horizon (where the model lets them): computed here with rollout_q's loop in torch."""
+    M = M_ROLLOUTS
+    seen = {}
+    for name, model in models.items():
+        seen[name] = set()
+        for make_policy in POLICIES.values():
+            for seed in ROLLOUT_SEEDS:
+                obs, act, noise = rollout_case(batch, model, seed)
+                K = obs.shape[0] * M
+                seen[name] |= rollout_outcomes(make_policy(), model, obs.repeat_interleave(M, 0),
+                                               act.repeat_interleave(M, 0), noise["model"].reshape(H, K),
+                                               noise["policy"].reshape(H, K))
     every = {"hole0", "hole later", "lost0", "lost later", "horizon"}
-    assert SEEN["learned"] == SEEN["fitted"] == every
-    assert SEEN["true"] == SEEN["wide"] == every - {"horizon"}
+    assert seen["learned"] == seen["fitted"] == every
+    assert seen["true"] == seen["wide"] == every - {"horizon"}
 
 
 @pytest.mark.parametrize("model_name", ["learned", "fitted", "true"])
@@ -235,31 +249,37 @@ def hard_putter() -> GaussianPolicy:
     return GaussianPolicy(torch.tensor([4.0] * 6 + [-0.5], dtype=F64), RBFFeatures(REF_CENTRES, 4.0), 6, 1)
 
 
-@pytest.mark.parametrize("policy_name", list(POLICIES) + ["stuck", "hard"])
+EVAL_POLICIES = {**POLICIES, "stuck": stuck_policy, "hard": hard_putter}
+EVAL_CASES = ((21, 500), (22, 37))  # (generator seed, episodes)
+
+
+def torch_episode_kinds(policy) -> set[str]:
+    """How the episodes of the evaluation cases end (the torch loop's record)."""
+    return set().union(*(torch_evaluate_return(policy, torch.Generator().manual_seed(seed), n)[2]
+                         for seed, n in EVAL_CASES))
+
+
+@pytest.mark.parametrize("policy_name", list(EVAL_POLICIES))
 def test_evaluate_return_equals_the_torch_loop(policy_name):
-    policy = {"stuck": stuck_policy, "hard": hard_putter}.get(policy_name, POLICIES.get(policy_name))()
-    kinds = set()
-    for seed, n in ((21, 500), (22, 37)):
+    policy = EVAL_POLICIES[policy_name]()
+    for seed, n in EVAL_CASES:
         value = D.evaluate_return(policy, torch.Generator().manual_seed(seed), {"eval_episodes": n})
         ref, rets, k = torch_evaluate_return(policy, torch.Generator().manual_seed(seed), n)
         assert abs(value - ref) <= 1e-12 * max(1.0, abs(ref)), (value, ref)
-        kinds |= k
+    kinds = torch_episode_kinds(policy)
     if policy_name == "stuck":
         assert kinds == {"horizon"}
     elif policy_name == "hard":
         assert {"lost0", "lost later", "hole0"} <= kinds
     else:  # the evaluation's episodes end mid-horizon, and some reach it
         assert {"hole0", "hole later"} <= kinds
-    EVAL_KINDS.update(kinds)
 
 
-EVAL_KINDS: set = set()
-
-
-def test_the_episodes_above_end_in_every_way():
-    if not EVAL_KINDS:
-        pytest.skip("run with the evaluation tests")
-    assert EVAL_KINDS == {"hole0", "hole later", "lost0", "lost later", "horizon"}
+def test_the_episodes_compared_above_end_in_every_way():
+    """Over the evaluation cases of every policy compared above: episodes end in the hole
+    and lost, at the first putt and later, and reach the horizon."""
+    kinds = set().union(*(torch_episode_kinds(make()) for make in EVAL_POLICIES.values()))
+    assert kinds == {"hole0", "hole later", "lost0", "lost later", "horizon"}
 
 
 # ====================================================================== determinism
