@@ -32,8 +32,8 @@ __all__ = ["Domain", "DomainInfo", "GridworldDomain", "MinigolfDomain", "Swimmer
 
 @dataclass(frozen=True, kw_only=True)
 class DomainInfo:
-    """The static facts of a domain: equal to the attributes of the :class:`Domain` that
-    :func:`get_domain` builds (tests/test_imports.py), known without importing it."""
+    """The static facts of a domain, known without importing it: the one table of them,
+    from which the :class:`Domain` that :func:`get_domain` builds takes its attributes."""
 
     name: str
     """Short name (``gamps collect NAME``)."""
@@ -57,6 +57,9 @@ class DomainInfo:
 
 
 _INFO: dict[str, DomainInfo] = {d.name: d for d in (
+    # v1 fits its model as the paper did (Adam, lr 0.01, 500 steps from W = 0); v0 keeps the
+    # exact argmax it was first reproduced with, and no defaults, as first recorded (so its
+    # earlier runs keep their config hashes). Horizons and env ids: those of the layouts.
     DomainInfo(name="gridworld", env_id="gamps/TwoAreasGridworld-v1", gamma=0.99, horizon=7, discrete=True,
                default_n=1000, policy_lr=0.2, policy_betas=(0.9, 0.999),
                defaults={"model_fit": "adam", "model_steps": 500, "model_lr": 0.01}),

@@ -18,17 +18,23 @@ if TYPE_CHECKING:
 
 
 class Domain(ABC):
-    """One environment of the paper, with everything the stages need from it."""
+    """One environment of the paper, with everything the stages need from it. Its static
+    facts (name, env id, gamma, horizon, discrete, default N, the policy's Adam settings,
+    the training defaults) are those of its :class:`gamps_cli.domains.DomainInfo`, the one
+    table of them, which reports read without importing the domain."""
 
-    name: str
-    env_id: str
-    gamma: float
-    horizon: int
-    discrete: bool
-    default_n: int
-    """Dataset size of the paper's experiment on this env."""
     exact_evaluation: bool = False
     """Whether :meth:`evaluate_return` is exact (DP) and ignores its generator."""
+
+    def __init__(self, name: str) -> None:
+        from gamps_cli.domains import domain_info
+
+        self.info = info = domain_info(name)
+        self.name, self.env_id, self.gamma, self.horizon = info.name, info.env_id, info.gamma, info.horizon
+        self.discrete, self.default_n = info.discrete, info.default_n
+        """``default_n``: the dataset size of the paper's experiment on this env."""
+        self.policy_lr, self.policy_betas = info.policy_lr, tuple(info.policy_betas)
+        """SPEC's Adam settings of the policy: learning rate and betas."""
 
     @abstractmethod
     def behaviour_policy(self, policy_seed: int) -> Policy:
@@ -70,13 +76,9 @@ class Domain(ABC):
         """The model-fit settings a fitted model records (and is found by)."""
         return {}
 
-    # Optimiser settings of SPEC (Adam): policy learning rate and betas.
-    policy_lr: float
-    policy_betas: tuple[float, float] = (0.9, 0.999)
-
     def train_defaults(self) -> dict:
         """Domain settings of a training run (SPEC), recorded in its config."""
-        return {}
+        return self.info.train_defaults()
 
 
 def check_positive(name: str, value: int) -> int:

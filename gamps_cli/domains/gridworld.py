@@ -25,27 +25,17 @@ class GridworldDomain(Domain):
     """The two-areas gridworld, in one of its layouts (SPEC §2): ``gridworld`` is v1 (the
     paper's experiments), ``gridworld-v0`` the first reconstruction."""
 
-    default_n = 1000
-    gamma = gw.GAMMA
-    discrete = True
     exact_evaluation = True
-    policy_lr = 0.2
-    policy_betas = (0.9, 0.999)
 
     def __init__(self, layout: gw.Layout, name: str) -> None:
-        self.layout, self.name = layout, name
-        self.env_id = layout.env_id
-        self.horizon = layout.horizon
+        super().__init__(name)
+        if (layout.env_id, layout.horizon, gw.GAMMA) != (self.env_id, self.horizon, self.gamma):
+            raise ValueError(f"layout {layout.version} ({layout.env_id}, horizon {layout.horizon}) is not the one of "
+                             f"domain {name!r} ({self.env_id}, horizon {self.horizon})")
+        self.layout = layout
         self._true_P: torch.Tensor | None = None
         self._rewards = torch.as_tensor(gw.REWARD)
         self._initial = torch.as_tensor(gw.INITIAL_DIST)
-
-    def train_defaults(self) -> dict:
-        """v1 fits its model as the paper did (Adam, lr 0.01, 500 steps from W = 0); v0
-        keeps the exact argmax it was first reproduced with."""
-        if self.layout is gw.V1:
-            return {"model_fit": "adam", "model_steps": 500, "model_lr": 0.01}
-        return {}  # v0 (exact fit): as first recorded, so its earlier runs keep their config hashes
 
     def behaviour_policy(self, policy_seed: int) -> TabularSoftmaxPolicy:
         """Upper area: logits i.i.d. N(0, 0.1^2) from ``policy_seed``. Lower area, v0: logit

@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 import torch
 
-import envs
 from gamps_cli.data import TrajectoryBatch
 from gamps_cli.domains.base import Domain
 from gamps_cli.models import DTYPE, FitResult, TransitionModel
@@ -29,19 +28,11 @@ from gamps_cli.value import rollout_q
 class MinigolfDomain(Domain):
     """One-dimensional putting with two friction areas (SPEC §3)."""
 
-    name = "minigolf"
-    env_id = envs.MINIGOLF_ID
-    default_n = 50
-    gamma = 0.99
-    horizon = 20
-    discrete = False
-    policy_lr = 0.08
-    policy_betas = (0.0, 0.999)
     RBF_CENTRES = (0.0, 4.0, 8.0, 12.0, 16.0, 20.0)
     RBF_WIDTH = 4.0
 
-    def train_defaults(self) -> dict:
-        return {"model_lr": 0.02, "rollouts": 10, "rollout_horizon": 20, "eval_episodes": 500}
+    def __init__(self) -> None:
+        super().__init__("minigolf")
 
     def behaviour_policy(self, policy_seed: int) -> GaussianPolicy:
         """theta_mu = 1 on the six RBF features, log std = 0 (no random part)."""

@@ -51,18 +51,8 @@ def swimmer_reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor)
 class SwimmerDomain(Domain):
     """Gymnasium ``Swimmer-v5`` with the root position in the observation (SPEC §4)."""
 
-    name = "swimmer"
-    env_id = "Swimmer-v5"
-    gamma = 0.99
-    horizon = 100
-    discrete = False
-    default_n = 100
-    policy_lr = 0.008
-    policy_betas = (0.9, 0.999)
-
-    def train_defaults(self) -> dict:
-        return {"model_lr": 2e-4, "model_epochs": 300, "model_patience": 5, "model_batch": 256, "rollouts": 20,
-                "rollout_horizon": 25, "eval_episodes": 10, "oracle_transitions": 200}
+    def __init__(self) -> None:
+        super().__init__("swimmer")
 
     def make_env(self):
         """One ``Swimmer-v5`` env as SPEC §4 configures it (truncated at the horizon)."""
