@@ -110,7 +110,13 @@ def test_static_domain_facts_equal_the_domains(name):
     """domain_info (no imports) says what the domain object built by get_domain says."""
     from gamps_cli.domains import domain_info, get_domain
 
+    import envs
+    from envs import gridworld as gw
+
     info, domain = domain_info(name), get_domain(name)
+    registered = {"gridworld": gw.V1.env_id, "gridworld-v0": gw.V0.env_id, "minigolf": envs.MINIGOLF_ID,
+                  "swimmer": "Swimmer-v5"}
+    assert info.env_id == registered[name]  # the table names the envs the env modules register
     for field in ("name", "env_id", "gamma", "horizon", "discrete", "default_n", "policy_lr"):
         assert getattr(info, field) == getattr(domain, field), field
     assert tuple(info.policy_betas) == tuple(domain.policy_betas)
